@@ -1,0 +1,1 @@
+"""flexsat_ros: SIL attitude control of an orbiting flexible spacecraft over ROS 2."""

@@ -1,0 +1,119 @@
+"""The ``flexsat`` command: each subcommand maps onto one module.
+
+    flexsat sim       offline closed loop (model/loop.py)
+    flexsat sil       the node set as processes over ROS 2, recorded (sil.py)
+    flexsat plant | controller | reference | record | replay   one node (nodes/)
+    flexsat regress   controller regression against a bag (regress.py)
+    flexsat report    summary and figure from a bag (report.py)
+
+Bad input is one line on stderr naming what is wrong and the accepted range, with exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import sys
+
+from . import params
+
+NODE_COMMANDS = {
+    'plant': 'flexsat_ros.nodes.plant',
+    'controller': 'flexsat_ros.nodes.controller',
+    'reference': 'flexsat_ros.nodes.reference',
+    'record': 'flexsat_ros.nodes.recorder',
+    'replay': 'flexsat_ros.nodes.replay',
+}
+
+
+class UsageError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def case_name(params_file: str | None) -> str:
+    """'A1' for config/A1.yaml; 'custom' without a params file."""
+    if not params_file:
+        return 'custom'
+    return os.path.splitext(os.path.basename(params_file))[0]
+
+
+def _add_param_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--params-file', help='ROS 2 parameter file, e.g. config/A1.yaml')
+    p.add_argument('-p', dest='assignments', action='append', default=[], metavar='NAME:=VALUE',
+                   help='set one parameter (repeatable), as --ros-args -p does')
+
+
+def _cmd_sim(a) -> int:
+    from . import report
+    from .model.integrate import NonFiniteError
+    from .model.loop import simulate
+
+    values = params.resolve(a.params_file, a.assignments)
+    try:
+        result = simulate(values)
+    except NonFiniteError as exc:
+        raise UsageError(f'simulation stopped: {exc}') from None
+    tr = report.from_loop(result)
+    m = report.metrics(tr)
+    case = case_name(a.params_file)
+    if a.plot:
+        report.plot(tr, a.plot, title=f'flexsat sim {case}')
+    if a.json:
+        print(json.dumps({'case': case, **m, **({'plot': a.plot} if a.plot else {})}))
+    else:
+        print(f'flexsat sim: case {case}, N = {values["num_modes"]}, {values["rate_hz"]:g} Hz, '
+              f'{m["final_time"]:g} s')
+        print(report.summary_text(m, case))
+        if a.plot:
+            print(f'figure: {a.plot}')
+    return 0
+
+
+def _cmd_params(a) -> int:
+    print(params.markdown_table())
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog='flexsat', description=__doc__.split('\n')[0])
+    sub = ap.add_subparsers(dest='command', required=True, metavar='COMMAND')
+
+    p = sub.add_parser('sim', help='run the offline closed loop and print its summary')
+    _add_param_options(p)
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.add_argument('--plot', metavar='FILE.png', help='write the paper-style figure')
+    p.set_defaults(func=_cmd_sim)
+
+    p = sub.add_parser('params', help='print the parameter table (Markdown)')
+    p.set_defaults(func=_cmd_params)
+
+    for name, module in NODE_COMMANDS.items():
+        sub.add_parser(name, help=f'run the {name} node (arguments go to the node: --ros-args ...)')
+    for name, module, help_text in EXTRA_COMMANDS:
+        p = sub.add_parser(name, help=help_text)
+        importlib.import_module(module).add_arguments(p)
+        p.set_defaults(func=importlib.import_module(module).run)
+    return ap
+
+
+# Subcommands whose options live with their module: (name, module, help).
+EXTRA_COMMANDS: list[tuple[str, str, str]] = []
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in NODE_COMMANDS:
+        module = importlib.import_module(NODE_COMMANDS[argv[0]])
+        return module.main(args=[f'flexsat {argv[0]}', *argv[1:]]) or 0
+    ap = build_parser()
+    a = ap.parse_args(argv)
+    try:
+        return a.func(a)
+    except (params.ParameterError, UsageError) as exc:
+        print(f'flexsat {a.command}: error: {exc}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,108 @@
+"""The discrete closed loop the SIL runs, without ROS: this alone is ``flexsat sim``.
+
+At each sample t_k = k T (integer ns): the plant's measured psi, psi_dot and the generator's v(t_k) go to
+the adaptive law, which returns u_k; the plant advances to t_(k+1) with u_k held and the disturbance noise
+w_k held. The plant, reference and controller nodes run exactly these calls in this order, so a lockstep
+ROS run reproduces this loop to round-off.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .adaptive import AdaptiveLaw, Gains
+from .integrate import DisturbanceNoise, PlantIntegrator, initial_state
+from .reference import CommandGenerator
+from .spacecraft import Spacecraft, SpacecraftParams
+
+
+def period_ns(rate_hz: float) -> int:
+    """The sample period in integer nanoseconds: the one time grid every part shares."""
+    return int(round(1e9 / rate_hz))
+
+
+def num_samples(values: dict) -> int:
+    """Controls computed in a run: t_k = k T for k < K, the run ends at t_K >= duration."""
+    T = period_ns(values['rate_hz'])
+    return int(-(-int(round(values['duration'] * 1e9)) // T))
+
+
+class PlantModel:
+    """The plant as the plant node owns it: spacecraft, integrator, disturbance and state."""
+
+    def __init__(self, values: dict):
+        self.sc = Spacecraft(SpacecraftParams.from_params(values))
+        self.T_ns = period_ns(values['rate_hz'])
+        self.integrator = PlantIntegrator(self.sc, self.T_ns * 1e-9, values['disturbance_time_constant'])
+        self.noise = DisturbanceNoise(values['disturbance_seed'], values['disturbance_amplitude'],
+                                      values['disturbance_time_constant'], self.T_ns * 1e-9)
+        self.disturbance_enabled = values['disturbance_enabled']
+        self.X = initial_state(self.sc)
+        self.k = 0
+
+    @property
+    def t_ns(self) -> int:
+        return self.k * self.T_ns
+
+    def measurement(self) -> tuple[float, float]:
+        """(psi, psi_dot): all a bus measures."""
+        return float(self.X[0]), float(self.X[self.sc.N + 1])
+
+    def step(self, u: float) -> None:
+        """Hold u over [t_k, t_(k+1)) and advance."""
+        w = self.noise.next(self.disturbance_enabled)
+        self.X = self.integrator.advance(self.X, u, w)
+        self.k += 1
+
+
+def make_generator(values: dict) -> CommandGenerator:
+    return CommandGenerator(values['zeta_c'], values['omega_c'], values['target_pitch'])
+
+
+def make_law(values: dict) -> AdaptiveLaw:
+    return AdaptiveLaw(Gains.from_params(values), values['ky_hat_initial'], tuple(values['U_hat_initial']))
+
+
+@dataclass
+class LoopResult:
+    """A run sampled at t_k. States have K + 1 rows (t_0..t_K), controls K rows (t_0..t_(K-1))."""
+    t: np.ndarray            # [s], K + 1
+    X: np.ndarray            # plant state [psi, p, psi_dot, p_dot, d], K + 1 rows
+    v: np.ndarray            # reference, K + 1 rows
+    u: np.ndarray            # torque sent, K
+    e: np.ndarray            # tracking error, K
+    ky_hat: np.ndarray       # estimates used for u_k, K
+    U_hat: np.ndarray        # K x 3
+    saturated: np.ndarray    # K, bool
+    tip: np.ndarray          # tip deflection, K + 1
+    num_modes: int
+    values: dict
+
+
+def simulate(values: dict) -> LoopResult:
+    plant = PlantModel(values)
+    gen = make_generator(values)
+    law = make_law(values)
+    K = num_samples(values)
+    n_X = plant.X.size
+    X = np.empty((K + 1, n_X))
+    v = np.empty((K + 1, 3))
+    u = np.empty(K)
+    e = np.empty(K)
+    ky = np.empty(K)
+    U = np.empty((K, 3))
+    sat = np.zeros(K, dtype=bool)
+    for k in range(K):
+        t_ns = plant.t_ns
+        X[k] = plant.X
+        v[k] = gen.advance_to(t_ns)
+        psi, psi_dot = plant.measurement()
+        out = law.step(t_ns, psi, psi_dot, v[k])
+        u[k], e[k], ky[k], U[k], sat[k] = out.u, out.e, out.ky_hat, out.U_hat, out.saturated
+        plant.step(out.u)
+    X[K] = plant.X
+    v[K] = gen.advance_to(plant.t_ns)
+    t = np.arange(K + 1) * (plant.T_ns * 1e-9)
+    tip = X[:, 1:plant.sc.N + 1] @ plant.sc.tip
+    return LoopResult(t, X, v, u, e, ky, U, sat, tip, plant.sc.N, dict(values))

@@ -1,0 +1,251 @@
+"""The one table of every flexsat_ros parameter.
+
+Each entry names the node that declares it, the paper's symbol, the SI unit, the default, the accepted
+range and whether it may change while the node runs. The CLI's ``-p name:=value`` parser, the
+params-file reader, the node declarations (descriptors and on-set validation) and the README/docs table
+are all built from this table; no default or range is written anywhere else.
+
+Names are unique across nodes, so ``-p gamma:=0.02`` means the same thing to ``flexsat sim`` and to
+``ros2 param set /controller gamma 0.02``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import yaml
+
+NODES = ('plant', 'controller', 'reference')
+
+
+class ParameterError(ValueError):
+    """A parameter value outside its accepted range, of the wrong type, or unknown."""
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    node: str
+    kind: str                  # 'float', 'int', 'bool', 'str', 'float[3]'
+    default: Any
+    symbol: str
+    unit: str
+    description: str
+    low: float | None = None   # inclusive bounds unless the *_open flag is set
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+    live: bool = False         # may change at run time (else read-only once the node runs)
+
+    def range_text(self) -> str:
+        """The accepted range in words, e.g. '(0, inf)' or 'one of lockstep, realtime'."""
+        if self.choices:
+            return 'one of ' + ', '.join(self.choices)
+        if self.kind == 'bool':
+            return 'true or false'
+        if self.kind == 'str':
+            return 'text'
+        lo = '-inf' if self.low is None else f'{self.low:g}'
+        hi = 'inf' if self.high is None else f'{self.high:g}'
+        left = '(' if self.low_open or self.low is None else '['
+        right = ')' if self.high_open or self.high is None else ']'
+        text = f'{left}{lo}, {hi}{right}'
+        if self.kind == 'float[3]':
+            return f'3 numbers, each in {text}'
+        if self.kind == 'int':
+            return f'integer in {text}'
+        return f'finite number in {text}'
+
+    def check(self, value: Any) -> Any:
+        """Return ``value`` converted to this parameter's kind, or raise ParameterError with the reason."""
+        def fail(why: str):
+            raise ParameterError(f'{self.name}: {why}; accepted: {self.range_text()}')
+
+        if self.kind == 'bool':
+            if not isinstance(value, bool):
+                fail(f'expected true or false, got {value!r}')
+            return value
+        if self.kind == 'str':
+            if not isinstance(value, str):
+                fail(f'expected text, got {value!r}')
+            if self.choices and value not in self.choices:
+                fail(f'{value!r} is not accepted')
+            return value
+        if self.kind == 'float[3]':
+            if isinstance(value, (str, bytes)) or not hasattr(value, '__len__') or len(value) != 3:
+                fail(f'expected 3 numbers, got {value!r}')
+            return [self._number(v, fail) for v in value]
+        return self._number(value, fail)
+
+    def _number(self, value: Any, fail) -> float | int:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            fail(f'expected a number, got {value!r}')
+        if self.kind == 'int':
+            if isinstance(value, float):
+                if not value.is_integer():
+                    fail(f'expected an integer, got {value!r}')
+                value = int(value)
+        else:
+            value = float(value)
+            if not math.isfinite(value):
+                fail(f'{value!r} is not finite')
+        if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
+            fail(f'{value!r} is out of range')
+        if self.high is not None and (value > self.high or (self.high_open and value == self.high)):
+            fail(f'{value!r} is out of range')
+        return value
+
+
+def _p(*args, **kw) -> Param:
+    return Param(*args, **kw)
+
+
+TABLE: tuple[Param, ...] = (
+    # plant: structure (read-only while running)
+    _p('num_modes', 'plant', 'int', 5, 'N', '-', 'number of elastic modes kept (admissible functions)',
+       1, 100),
+    _p('hub_inertia', 'plant', 'float', 3972.0, 'J', 'kg m^2', 'hub moment of inertia about the pitch axis',
+       0.0, None, low_open=True),
+    _p('appendage_inertia', 'plant', 'float', 500.0, 'J1', 'kg m^2',
+       'rigid inertia of one appendage about the hub centre', 0.0, None),
+    _p('mass_per_length', 'plant', 'float', 0.2, 'rho', 'kg/m', 'appendage mass per unit length',
+       0.0, None, low_open=True),
+    _p('bending_stiffness', 'plant', 'float', 1500.0, 'EI', 'N m^2', 'appendage bending stiffness',
+       0.0, None, low_open=True),
+    _p('damping_coefficient', 'plant', 'float', 545.0, 'CI', 'N m^2 s',
+       'appendage Kelvin-Voigt damping coefficient (Cpp = CI/EI Kpp)', 0.0, None),
+    _p('appendage_length', 'plant', 'float', 30.0, 'Lb', 'm', 'length of each appendage',
+       0.0, None, low_open=True),
+    _p('hub_radius', 'plant', 'float', 1.0, 'r', 'm', 'hub radius (appendage root offset)', 0.0, None),
+    _p('orbit_altitude', 'plant', 'float', 400e3, 'h', 'm', 'circular orbit altitude (sets Omega)',
+       0.0, None),
+    # plant: run
+    _p('rate_hz', 'plant', 'float', 100.0, '1/T', 'Hz', 'control (sample and hold) rate', 0.0, 10000.0,
+       low_open=True),
+    _p('duration', 'plant', 'float', 200.0, 't_f', 's', 'length of the run in sim time', 0.0, None,
+       low_open=True),
+    _p('clock_mode', 'plant', 'str', 'lockstep', '-', '-',
+       'lockstep: plant waits for each torque; realtime: plant runs on a wall timer',
+       choices=('lockstep', 'realtime')),
+    _p('torque_timeout', 'plant', 'float', 1.0, '-', 's',
+       'lockstep: wall time to wait for the torque answering a sample', 0.0, None, low_open=True,
+       live=True),
+    _p('timeout_action', 'plant', 'str', 'hold', '-', '-',
+       'torque applied when none arrived in time: hold the last one, or zero',
+       choices=('hold', 'zero'), live=True),
+    _p('disturbance_enabled', 'plant', 'bool', False, 'd', '-', 'add the random disturbance torque d(t)',
+       live=True),
+    _p('disturbance_amplitude', 'plant', 'float', 1.0, '-', 'N m',
+       'twice the stationary standard deviation of d (|d| below it about 95 % of the time)', 0.0, None),
+    _p('disturbance_time_constant', 'plant', 'float', 0.5, 'tau_d', 's',
+       'time constant of the filter 1/(tau_d s + 1) shaping d', 0.0, None, low_open=True),
+    _p('disturbance_seed', 'plant', 'int', 0, '-', '-', 'seed of the disturbance noise', 0, 2**31 - 1),
+    # controller
+    _p('lam', 'controller', 'float', 100.0, 'lambda', '1/s', 'output weight: y = psi_dot + lam psi',
+       0.0, None, low_open=True, live=True),
+    _p('gamma', 'controller', 'float', 0.01, 'gamma', '-', 'adaptation weight of ky_hat', 0.0, None,
+       low_open=True, live=True),
+    _p('Gamma', 'controller', 'float[3]', [0.02, 0.03, 0.04], 'Gamma', '-',
+       'diagonal adaptation weights of U_hat', 0.0, None, low_open=True, live=True),
+    _p('sigma', 'controller', 'float', 0.0, 'sigma', '-', 'sigma-modification leakage', 0.0, None,
+       live=True),
+    _p('rate_convention', 'controller', 'str', 'divide', '-', '-',
+       'how gamma and Gamma scale the rates: divide (eq. 37), multiply, or mixed '
+       '(gamma divides, Gamma multiplies)', choices=('divide', 'multiply', 'mixed'), live=True),
+    _p('ky_hat_initial', 'controller', 'float', -1e5, 'ky_hat(0)', 'N m s', 'initial output-feedback gain',
+       live=True),
+    _p('U_hat_initial', 'controller', 'float[3]', [0.0, 0.0, 0.0], 'U_hat(0)', 'N m',
+       'initial feedforward gains on v', live=True),
+    _p('torque_limit', 'controller', 'float', 0.0, 'u_max', 'N m', 'clamp |u| to this; 0 means no limit',
+       0.0, None, live=True),
+    _p('adaptation_enabled', 'controller', 'bool', True, '-', '-', 'integrate the adaptation law (false '
+       'freezes ky_hat and U_hat)', live=True),
+    # reference
+    _p('zeta_c', 'reference', 'float', 1.0, 'zeta_c', '-', 'command generator damping ratio', 0.0, None,
+       low_open=True, live=True),
+    _p('omega_c', 'reference', 'float', 0.07, 'omega_c', 'rad/s', 'command generator natural frequency',
+       0.0, None, low_open=True, live=True),
+    _p('target_pitch', 'reference', 'float', 1.0, 'psi*', 'rad',
+       'target pitch; a change starts a new maneuver from the current reference state', live=True),
+)
+
+BY_NAME: dict[str, Param] = {p.name: p for p in TABLE}
+
+
+def defaults(node: str | None = None) -> dict[str, Any]:
+    """Default values, of one node or of all."""
+    return {p.name: _copy(p.default) for p in TABLE if node is None or p.node == node}
+
+
+def _copy(v):
+    return list(v) if isinstance(v, list) else v
+
+
+def check(name: str, value: Any) -> Any:
+    """Validate one named value; ParameterError names it and the accepted range."""
+    if name not in BY_NAME:
+        raise ParameterError(f'{name}: unknown parameter; known: {", ".join(BY_NAME)}')
+    return BY_NAME[name].check(value)
+
+
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """Parse ``name:=value`` as ``--ros-args -p`` does (YAML value syntax) and validate it."""
+    name, sep, raw = text.partition(':=')
+    if not sep or not name:
+        raise ParameterError(f'{text!r}: expected name:=value')
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as exc:
+        raise ParameterError(f'{name}: cannot read value {raw!r} ({exc.problem})') from None
+    return name, check(name, value)
+
+
+def load_params_file(path: str) -> dict[str, Any]:
+    """Read a ROS 2 parameter file (``node: ros__parameters: {...}``, '/**' and '/node' keys allowed).
+
+    Returns the validated flat mapping; a name under the wrong node is an error.
+    """
+    try:
+        with open(path) as f:
+            doc = yaml.safe_load(f)
+    except OSError as exc:
+        raise ParameterError(f'params file {path}: {exc.strerror}') from None
+    except yaml.YAMLError as exc:
+        raise ParameterError(f'params file {path}: not YAML ({exc})') from None
+    if not isinstance(doc, dict):
+        raise ParameterError(f'params file {path}: expected a mapping of node names')
+    out: dict[str, Any] = {}
+    for key, body in doc.items():
+        node = str(key).lstrip('/')
+        if not isinstance(body, dict) or not isinstance(body.get('ros__parameters'), dict):
+            raise ParameterError(f'params file {path}: {key}: expected ros__parameters')
+        for name, value in body['ros__parameters'].items():
+            value = check(name, value)
+            if node not in ('**', BY_NAME[name].node):
+                raise ParameterError(f'{name}: belongs to node {BY_NAME[name].node}, found under {key}')
+            out[name] = value
+    return out
+
+
+def resolve(params_file: str | None = None, assignments: list[str] = ()) -> dict[str, Any]:
+    """Defaults, overlaid by a params file, overlaid by ``name:=value`` assignments."""
+    values = defaults()
+    if params_file:
+        values.update(load_params_file(params_file))
+    for text in assignments:
+        name, value = parse_assignment(text)
+        values[name] = value
+    return values
+
+
+def markdown_table() -> str:
+    """The parameter table for the README and docs."""
+    rows = ['| node | name | symbol | unit | default | accepted | live | meaning |',
+            '|---|---|---|---|---|---|---|---|']
+    for p in TABLE:
+        default = p.default if not isinstance(p.default, bool) else str(p.default).lower()
+        rows.append(f'| {p.node} | `{p.name}` | {p.symbol} | {p.unit} | {default} | {p.range_text()} | '
+                    f'{"yes" if p.live else "no"} | {p.description} |')
+    return '\n'.join(rows)

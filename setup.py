@@ -1,0 +1,38 @@
+"""ament_python package flexsat_ros; also installs into a plain virtual environment with pip."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'flexsat_ros'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['tests', 'tests.*', 'bench']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+    ],
+    python_requires='>=3.10',
+    install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'mcap'],
+    extras_require={
+        'plot': ['matplotlib'],
+        'test': ['pytest', 'matplotlib', 'rosbags', 'mcap-ros2-support'],
+    },
+    zip_safe=True,
+    maintainer='flexsat_ros developers',
+    maintainer_email='flexsat@example.com',
+    description='SIL attitude control of an orbiting flexible spacecraft over ROS 2',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'flexsat = flexsat_ros.cli:main',
+            'plant = flexsat_ros.nodes.plant:main',
+            'controller = flexsat_ros.nodes.controller:main',
+            'reference = flexsat_ros.nodes.reference:main',
+            'recorder = flexsat_ros.nodes.recorder:main',
+            'replay = flexsat_ros.nodes.replay:main',
+        ],
+    },
+)

@@ -1,0 +1,144 @@
+"""The package builds with colcon (ament_python) into the standard ROS 2 install layout, and an
+installed executable runs from the install tree the way ``ros2 run`` starts it.
+
+Also checks, when this interpreter's environment has flexsat_ros pip-installed, that the
+console scripts landed next to the interpreter (``pip install -e .``).
+"""
+import importlib.metadata
+import importlib.util
+import os
+import shutil
+import site
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PKG = 'flexsat_ros'
+EXECUTABLES = ('plant', 'controller', 'reference', 'recorder', 'replay', 'flexsat')
+SOURCES = ('package.xml', 'setup.py', 'setup.cfg', 'resource', 'flexsat_ros', 'config')
+
+
+
+@pytest.fixture(scope='module')
+def colcon_install(tmp_path_factory):
+    """Build a copy of the package sources with colcon; returns <install>/flexsat_ros."""
+    if importlib.util.find_spec('colcon_core') is None:
+        pytest.skip('colcon is not installed in this interpreter '
+                    '(pip install colcon-core colcon-ros colcon-python-setup-py)')
+    ws = tmp_path_factory.mktemp('colcon_ws')
+    src = ws / 'src' / PKG
+    src.mkdir(parents=True)
+    ignore = shutil.ignore_patterns('__pycache__', '*.pyc', '*.egg-info')
+    for name in SOURCES:
+        path = REPO / name
+        if path.is_dir():
+            shutil.copytree(path, src / name, ignore=ignore)
+        elif path.exists():
+            shutil.copy2(path, src / name)
+    env = {k: v for k, v in os.environ.items()
+           if k not in ('AMENT_PREFIX_PATH', 'COLCON_PREFIX_PATH', 'CMAKE_PREFIX_PATH')}
+    env['COLCON_HOME'] = str(ws / '.colcon')  # ignore any user colcon config
+    cmd = [sys.executable, '-m', 'colcon', '--log-base', str(ws / 'log'), 'build',
+           '--base-paths', str(ws / 'src'), '--build-base', str(ws / 'build'),
+           '--install-base', str(ws / 'install'), '--event-handlers', 'console_direct+']
+    result = subprocess.run(cmd, cwd=ws, env=env, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            timeout=180)
+    assert result.returncode == 0, f'colcon build failed:\n{result.stdout[-6000:]}'
+    prefix = ws / 'install' / PKG
+    assert prefix.is_dir(), f'no isolated install prefix {prefix}:\n{result.stdout[-3000:]}'
+    return prefix
+
+
+def site_packages(prefix: Path) -> Path:
+    found = sorted(prefix.glob('lib/python3*/site-packages'))
+    assert found, f'no lib/python3*/site-packages under {prefix}'
+    return found[0]
+
+
+def ros_run_env(prefix: Path) -> dict:
+    """What sourcing <install>/setup.sh gives an ament_python package: prefix and PYTHONPATH."""
+    env = dict(os.environ)
+    env['AMENT_PREFIX_PATH'] = str(prefix)
+    env['PYTHONPATH'] = os.pathsep.join(
+        [str(site_packages(prefix))] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep)
+                                        if p and Path(p).resolve() != REPO])
+    return env
+
+
+def ros_run_resolve(package: str, executable: str, env: dict) -> Path:
+    """Resolve ``ros2 run <package> <executable>``: the first AMENT_PREFIX_PATH entry whose
+    ament index registers the package, then <prefix>/lib/<package>/<executable>."""
+    for prefix in env['AMENT_PREFIX_PATH'].split(os.pathsep):
+        marker = Path(prefix, 'share', 'ament_index', 'resource_index', 'packages', package)
+        if marker.is_file():
+            exe = Path(prefix, 'lib', package, executable)
+            assert exe.is_file() and os.access(exe, os.X_OK), f'{exe} is not executable'
+            return exe
+    raise AssertionError(f'package {package} not found in AMENT_PREFIX_PATH')
+
+
+def test_colcon_install_layout(colcon_install):
+    prefix = colcon_install
+    for exe in EXECUTABLES:
+        path = prefix / 'lib' / PKG / exe
+        assert path.is_file(), f'missing executable {path}'
+        assert os.access(path, os.X_OK), f'{path} is not executable'
+        assert path.read_text().startswith('#!'), f'{path} has no shebang'
+    assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / PKG).is_file()
+    assert (prefix / 'share' / PKG / 'package.xml').read_text() == (REPO / 'package.xml').read_text()
+    configs = sorted(p.name for p in (REPO / 'config').glob('*.yaml'))
+    installed = sorted(p.name for p in (prefix / 'share' / PKG / 'config').glob('*.yaml'))
+    assert installed == configs
+    pkg_dir = site_packages(prefix) / PKG
+    assert (pkg_dir / '__init__.py').is_file()
+    assert (pkg_dir / 'processes.py').is_file()
+    assert not (pkg_dir / 'tests').exists() and not (site_packages(prefix) / 'tests').exists()
+    if importlib.util.find_spec('ament_index_python') is None:
+        return
+    # ament_index_python (what launch files and `ros2 pkg prefix` use) finds the same paths.
+    probe = subprocess.run(
+        [sys.executable, '-c', 'import sys; from ament_index_python.packages import '
+         'get_package_prefix, get_package_share_directory as s; '
+         'print(get_package_prefix(sys.argv[1])); print(s(sys.argv[1]))', PKG],
+        env=ros_run_env(prefix), capture_output=True, text=True, timeout=30)
+    assert probe.returncode == 0, probe.stderr
+    assert probe.stdout.split() == [str(prefix), str(prefix / 'share' / PKG)]
+
+
+def test_installed_flexsat_runs_from_install_tree(colcon_install, tmp_path):
+    if not (REPO / 'flexsat_ros' / 'cli.py').exists():
+        pytest.skip('flexsat_ros/cli.py is not written yet')
+    env = ros_run_env(colcon_install)
+    exe = ros_run_resolve(PKG, 'flexsat', env)
+    # Exactly as ros2 run does it: exec the file (its shebang picks the interpreter).
+    run = subprocess.run([str(exe), '--help'], cwd=tmp_path, env=env, stdin=subprocess.DEVNULL,
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, f'{exe} --help failed:\n{run.stdout}\n{run.stderr}'
+    assert run.stdout.strip(), 'flexsat --help printed nothing'
+    # Same script again, reporting where flexsat_ros was imported from.
+    probe = subprocess.run(
+        [sys.executable, '-c',
+         'import atexit, runpy, sys\n'
+         'atexit.register(lambda: print("FLEXSAT_ROS_FROM", '
+         'sys.modules["flexsat_ros"].__file__, file=sys.stderr))\n'
+         'sys.argv = sys.argv[1:]\n'
+         'runpy.run_path(sys.argv[0], run_name="__main__")\n', str(exe), '--help'],
+        cwd=tmp_path, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+        timeout=60)
+    lines = [ln for ln in probe.stderr.splitlines() if ln.startswith('FLEXSAT_ROS_FROM ')]
+    assert lines, probe.stderr
+    origin = Path(lines[-1].split(' ', 1)[1]).resolve()
+    assert origin.is_relative_to(colcon_install.resolve()), \
+        f'flexsat_ros imported from {origin}, not from the install tree {colcon_install}'
+
+
+def test_pip_console_scripts_next_to_interpreter():
+    if not list(importlib.metadata.distributions(name=PKG, path=site.getsitepackages())):
+        pytest.skip('flexsat_ros is not pip-installed in this interpreter')
+    bindir = Path(sys.executable).parent
+    for exe in EXECUTABLES:
+        assert (bindir / exe).is_file(), f'pip did not install console script {bindir / exe}'
