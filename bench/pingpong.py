@@ -61,7 +61,8 @@ EXTRA_JOINTS = ('pitch', 'p1', 'p2', 'p3', 'p4', 'tip', 'disturbance', 'u')  # ~
 
 def measure_round_trip(n: int = 2000, *, mode: str = DEFAULT_MODE, warmup: int = 200,
                        recorder: bool = False, extra: bool = False, sim_time: bool = False,
-                       raw: bool = False, idle_s: float = 1.0, timeout: float = 120.0,
+                       raw: bool = False, depth: int = 0, idle_s: float = 1.0,
+                       timeout: float = 120.0,
                        env: dict | None = None) -> dict:
     """Run one ping-pong measurement in fresh processes; returns the pinger's result dict.
 
@@ -80,7 +81,7 @@ def measure_round_trip(n: int = 2000, *, mode: str = DEFAULT_MODE, warmup: int =
         lease = claim_domain_id()
         env = ros_env(lease.domain_id)
     script = str(Path(__file__).resolve())
-    common = (['--mode', mode] + (['--sim-time'] if sim_time else [])
+    common = (['--mode', mode, '--depth', str(depth)] + (['--sim-time'] if sim_time else [])
               + (['--raw'] if raw else []))
     try:
         with ProcessSet(env=env, stop_timeout=3.0) as procs:
@@ -110,11 +111,21 @@ def measure_round_trip(n: int = 2000, *, mode: str = DEFAULT_MODE, warmup: int =
                 raise RuntimeError(f'pinger failed (rc {rc}):\n{pinger.output()[-3000:]}\n'
                                    f'ponger:\n{ponger.output()[-2000:]}')
             result = json.loads(lines[-1])
-            procs.stop()
+            if recorder:
+                _wait_until_idle(peers[1].pid)   # let it drain its queues before SIGINT
+            t0 = time.monotonic()
+            codes = procs.stop()   # SIGINT: how cleanly and quickly do the nodes exit?
+            result['peer_exit'] = {p.name: codes[p.name] for p in peers}
+            result['peer_stop_s'] = round(time.monotonic() - t0, 2)
             if recorder:
                 counts = [ln for ln in peers[1].output().splitlines()
                           if ln.startswith('recorded ')]
-                result['recorded'] = counts[-1].split(' ', 1)[1] if counts else None
+                got = json.loads(counts[-1].split(' ', 1)[1]) if counts else {}
+                result['recorded'] = got
+                # pongs: one per ping the ponger got (reliable), so compare with pings sent
+                result['recorder_lost'] = (
+                    2 * result['sent']['ping'] - got.get(PING, 0) - got.get(PONG, 0)
+                    + result['sent']['extra'] - got.get(EXTRA, 0)) if got else None
             return result
     finally:
         if lease is not None:
@@ -129,6 +140,15 @@ def _stats(values_ns: list[int]) -> dict:
     return {'median': round(statistics.median(us), 1), 'p99': round(p99, 1),
             'mean': round(statistics.fmean(us), 1), 'min': round(us[0], 1),
             'max': round(us[-1], 1)}
+
+
+def _wait_until_idle(pid: int, max_wait: float = 10.0) -> None:
+    """Until process ``pid`` used < 2 % CPU in two consecutive 0.2 s windows."""
+    deadline, quiet = time.monotonic() + max_wait, 0
+    while quiet < 2 and time.monotonic() < deadline:
+        c0 = _proc_cpu_s(pid)
+        time.sleep(0.2)
+        quiet = quiet + 1 if _proc_cpu_s(pid) - c0 < 0.004 else 0
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -198,6 +218,16 @@ class _WaitSetLoop:
                         sub.callback(taken[0])
 
 
+def _loop_qos(args):
+    """LOOP_QOS, or a copy with another history depth (--depth)."""
+    from flexsat_ros.messages import LOOP_QOS
+    if not args.depth:
+        return LOOP_QOS
+    from rclpy.qos import QoSProfile
+    return QoSProfile(history=LOOP_QOS.history, depth=args.depth,
+                      reliability=LOOP_QOS.reliability, durability=LOOP_QOS.durability)
+
+
 def _make_node(name, args, *, sim_time=False):
     import rclpy
     from rclpy.node import Node
@@ -246,13 +276,13 @@ def _serve_forever(args, node, executor):
 
 
 def role_ponger(args) -> int:
-    from flexsat_ros.messages import LOOP_QOS
     from geometry_msgs.msg import WrenchStamped
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import JointState
     rclpy, node = _make_node('ponger', args, sim_time=args.sim_time)
+    qos = _loop_qos(args)
     raw = args.raw or args.mode == 'raw'
-    pub = node.create_publisher(WrenchStamped, PONG, LOOP_QOS)
+    pub = node.create_publisher(WrenchStamped, PONG, qos)
     out = WrenchStamped()
     out.header.frame_id = 'body'
 
@@ -261,9 +291,11 @@ def role_ponger(args) -> int:
             msg = deserialize_message(msg, JointState)
         out.header.stamp = msg.header.stamp
         out.wrench.torque.z = -msg.position[0]
+        if args.sim_time:  # what this node's clock says when the ping is handled
+            out.wrench.force.x = float(node.get_clock().now().nanoseconds)
         pub.publish(serialize_message(out) if raw else out)
 
-    node.create_subscription(JointState, PING, on_ping, LOOP_QOS, raw=raw)
+    node.create_subscription(JointState, PING, on_ping, qos, raw=raw)
     executor = _make_executor(args, node)
     print('ponger ready', flush=True)
     _serve_forever(args, node, executor)
@@ -273,10 +305,10 @@ def role_ponger(args) -> int:
 
 def role_recorder(args) -> int:
     """Subscribes (raw, like a bag recorder) to every loop topic and counts."""
-    from flexsat_ros.messages import LOOP_QOS
     from geometry_msgs.msg import WrenchStamped
     from sensor_msgs.msg import JointState
     rclpy, node = _make_node('recorder', args, sim_time=args.sim_time)
+    qos = _loop_qos(args)
     counts = {PING: 0, PONG: 0, EXTRA: 0}
 
     def counter(topic):
@@ -284,10 +316,10 @@ def role_recorder(args) -> int:
             counts[topic] += 1
         return cb
 
-    node.create_subscription(JointState, PING, counter(PING), LOOP_QOS, raw=True)
-    node.create_subscription(WrenchStamped, PONG, counter(PONG), LOOP_QOS, raw=True)
+    node.create_subscription(JointState, PING, counter(PING), qos, raw=True)
+    node.create_subscription(WrenchStamped, PONG, counter(PONG), qos, raw=True)
     if args.extra:
-        node.create_subscription(JointState, EXTRA, counter(EXTRA), LOOP_QOS, raw=True)
+        node.create_subscription(JointState, EXTRA, counter(EXTRA), qos, raw=True)
     executor = _make_executor(args, node)
     print('recorder ready', flush=True)
     _serve_forever(args, node, executor)
@@ -299,20 +331,20 @@ def role_recorder(args) -> int:
 def role_pinger(args) -> int:
     import threading
 
-    from flexsat_ros.messages import LOOP_QOS
     from geometry_msgs.msg import WrenchStamped
     from rclpy.serialization import deserialize_message, serialize_message
     from rclpy.task import Future
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
     rclpy, node = _make_node('pinger', args)
+    qos = _loop_qos(args)
     mode, raw = args.mode, args.raw or args.mode == 'raw'
     total = args.warmup + args.n
     peers = dict(item.split(':') for item in args.peer_pids.split(',') if item)
 
-    ping_pub = node.create_publisher(JointState, PING, LOOP_QOS)
-    clock_pub = node.create_publisher(Clock, '/clock', LOOP_QOS) if args.sim_time else None
-    extra_pub = node.create_publisher(JointState, EXTRA, LOOP_QOS) if args.extra else None
+    ping_pub = node.create_publisher(JointState, PING, qos)
+    clock_pub = node.create_publisher(Clock, '/clock', qos) if args.sim_time else None
+    extra_pub = node.create_publisher(JointState, EXTRA, qos) if args.extra else None
     ping = JointState(name=['pitch'], position=[0.0], velocity=[0.0])
     ping.header.frame_id = 'body'
     clock = Clock()
@@ -320,7 +352,8 @@ def role_pinger(args) -> int:
                            velocity=[0.0] * len(EXTRA_JOINTS))
 
     state = {'expected': 0, 't_sent': 0, 'future': Future(), 'phase': 'discover'}
-    rt_ns, publish_ns, extra_ns = [], [], []
+    rt_ns, publish_ns, extra_ns, clock_seen = [], [], [], []
+    sent = {'ping': 0, 'extra': 0}
     event = threading.Event()
 
     def send(seq):
@@ -334,6 +367,7 @@ def role_pinger(args) -> int:
         t0 = time.perf_counter_ns()
         state['t_sent'] = t0
         ping_pub.publish(out)
+        sent['ping'] += 1
         if seq >= args.warmup:
             publish_ns.append(time.perf_counter_ns() - t0)
 
@@ -346,11 +380,14 @@ def role_pinger(args) -> int:
             return  # a duplicate answer to a repeated warm-up ping
         if seq >= args.warmup:
             rt_ns.append(t - state['t_sent'])
+            if clock_pub is not None:  # did the ponger see the /clock sent just before?
+                clock_seen.append(msg.wrench.force.x == seq * 1_000_000)
         if extra_pub is not None:
             extra_msg.header.stamp = msg.header.stamp
             extra_msg.position[0] = msg.wrench.torque.z
             t0 = time.perf_counter_ns()
             extra_pub.publish(extra_msg)
+            sent['extra'] += 1
             if seq >= args.warmup:
                 extra_ns.append(time.perf_counter_ns() - t0)
         if mode == 'thread':
@@ -362,7 +399,7 @@ def role_pinger(args) -> int:
         else:
             state['future'].set_result(seq)   # priming: first answer arrived
 
-    node.create_subscription(WrenchStamped, PONG, on_pong, LOOP_QOS, raw=raw)
+    node.create_subscription(WrenchStamped, PONG, on_pong, qos, raw=raw)
     executor = _make_executor(args, node)
     waitset = _WaitSetLoop(node) if mode == 'waitset' else None
     spinner = None
@@ -379,7 +416,9 @@ def role_pinger(args) -> int:
     never = Future()
     while (ping_pub.get_subscription_count() < args.subscribers
            or node.count_publishers(PONG) < 1
-           or (extra_pub is not None and extra_pub.get_subscription_count() < 1)):
+           or node.count_subscribers(PONG) < args.subscribers   # us (+ the recorder)
+           or (extra_pub is not None and args.subscribers > 1
+               and extra_pub.get_subscription_count() < 1)):
         if time.monotonic() > deadline:
             print('discovery timed out', file=sys.stderr)
             return 2
@@ -405,6 +444,7 @@ def role_pinger(args) -> int:
     rt_ns.clear()
     publish_ns.clear()
     extra_ns.clear()
+    clock_seen.clear()
 
     cpu0 = time.process_time()
     peer_cpu0 = {name: _proc_cpu_s(int(pid)) for name, pid in peers.items()}
@@ -440,17 +480,20 @@ def role_pinger(args) -> int:
     rt = rt_ns[-args.n:]
     result = {
         'mode': mode, 'n': len(rt), 'warmup': args.warmup, 'recorder': args.subscribers > 1,
-        'extra': args.extra, 'sim_time': args.sim_time, 'raw': raw,
+        'extra': args.extra, 'sim_time': args.sim_time, 'raw': raw, 'depth': args.depth,
         'rt_us': _stats(rt),
         'period_us': round(1e6 * wall / steps, 1),
         'publish_us': _stats(publish_ns),
         'cpu_us_per_step': {'pinger': round(1e6 * cpu / steps, 1),
                             **{k: round(1e6 * v / steps, 1) for k, v in peer_cpu.items()}},
         'idle_cpu_pct': idle,
+        'sent': sent,
         'domain_id': int(os.environ.get('ROS_DOMAIN_ID', '0')),
     }
     if extra_ns:
         result['extra_publish_us'] = _stats(extra_ns)
+    if clock_seen:  # fraction of pings handled with the ponger's clock already at this step
+        result['sim_clock_current'] = round(sum(clock_seen) / len(clock_seen), 3)
     print(json.dumps(result), flush=True)
     rclpy.try_shutdown()          # wakes a spinning executor (thread mode) ...
     if spinner is not None:
@@ -470,6 +513,8 @@ def _print_human(r: dict) -> None:
     if 'extra_publish_us' in r:
         line += f"  extra publish {r['extra_publish_us']['median']:5.1f} us"
     line += '  | cpu/step ' + ' '.join(f'{k} {v:.0f}' for k, v in cpu.items())
+    if r.get('recorder_lost') is not None:
+        line += f"  | recorder lost {r['recorder_lost']}"
     line += '  | idle cpu% ' + ' '.join(f'{k} {v:.0f}' for k, v in r['idle_cpu_pct'].items())
     print(line, flush=True)
 
@@ -489,6 +534,9 @@ def main(argv=None) -> int:
                         help='raw=True subscriptions + rclpy.serialization (any mode)')
     parser.add_argument('--sim-time', action='store_true',
                         help='pinger publishes /clock each step; ponger use_sim_time')
+    parser.add_argument('--depth', type=int, default=0,
+                        help='history depth of every publisher and subscription '
+                             '(default: that of LOOP_QOS)')
     parser.add_argument('--idle', type=float, default=1.0, help='idle CPU window [s]')
     parser.add_argument('--timeout', type=float, default=120.0)
     parser.add_argument('--role', choices=('pinger', 'ponger', 'recorder'), help=argparse.SUPPRESS)
@@ -510,6 +558,7 @@ def main(argv=None) -> int:
                 r = measure_round_trip(args.n, mode=mode, warmup=args.warmup,
                                        recorder=args.recorder, extra=args.extra,
                                        sim_time=args.sim_time, raw=args.raw,
+                                       depth=args.depth,
                                        idle_s=args.idle,
                                        timeout=args.timeout, env=env)
                 _print_human(r)

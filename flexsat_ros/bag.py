@@ -7,12 +7,16 @@ channel per topic (message encoding ``cdr``, metadata ``offered_qos_profiles`` a
 ``topic_type_hash``), chunked messages (log time = receive time) and a ``rosbag2`` metadata
 record whose ``serialized_metadata`` is the bag metadata as YAML.
 
-Crash safety: chunks are written whole with ``os.write`` (no user-space buffer), and
-``metadata.yaml`` is rewritten atomically after every chunk, so after SIGKILL the bag holds
-every message up to the last complete chunk and ``metadata.yaml`` counts only those (at most
-one more chunk may be in the file). On a write error (e.g. ENOSPC) the current file is cut
-back to the state ``metadata.yaml`` describes and :class:`BagError` is raised. A file without
-a summary (writer killed) is read by scanning its records up to the truncated tail.
+Crash safety: records go to the kernel at once (``os.pwrite``, no user-space buffer);
+schemas and channels are written as soon as a topic is added; a chunk (plus its message
+indexes) is one write, and ``metadata.yaml`` is rewritten atomically (temp file +
+``os.replace``) after it. So after SIGKILL the bag holds every message up to its last
+complete chunk, and ``metadata.yaml`` counts those (it may lag by the one chunk written
+just before the kill). An exception inside write() (KeyboardInterrupt) loses nothing:
+close() still finishes the files. On a write error (ENOSPC, ...) the open chunk is
+dropped, the files are finished if the disk allows, else cut back to what
+``metadata.yaml`` describes, and :class:`BagError` is raised. A file without a summary
+(writer killed) is read by scanning its records up to the truncated tail.
 
 No rclpy here: messages go in and come out as CDR bytes.
 """
@@ -266,6 +270,16 @@ class _Durable:
     end: int | None = None
 
 
+def _compress(compression: str, raw: bytes) -> bytes:
+    if compression == 'zstd':
+        import zstandard
+        return zstandard.ZstdCompressor().compress(raw)
+    if compression == 'lz4':
+        import lz4.frame
+        return lz4.frame.compress(raw)
+    return raw
+
+
 def _records(*recs) -> bytes:
     b = RecordBuilder()
     for r in recs:
@@ -355,14 +369,7 @@ class _FileWriter:
             index.setdefault(m.channel_id, []).append((m.log_time, inner.count))
             m.write(inner)
         raw = inner.end()
-        if self.compression == 'zstd':
-            import zstandard
-            data = zstandard.ZstdCompressor().compress(raw)
-        elif self.compression == 'lz4':
-            import lz4.frame
-            data = lz4.frame.compress(raw)
-        else:
-            data = raw
+        data = _compress(self.compression, raw)
         start = min(m.log_time for m in pending)
         end = max(m.log_time for m in pending)
         chunk = _rec.Chunk(compression='' if self.compression == 'none' else self.compression,
@@ -383,13 +390,12 @@ class _FileWriter:
         counts = dict(d.counts)
         for cid, entries in index.items():
             counts[cid] = counts.get(cid, 0) + len(entries)
-        span = _Durable(count=d.count + len(pending),
-                        start=start if d.start is None else min(d.start, start),
-                        end=end if d.end is None else max(d.end, end))
+        durable = replace(d, n_chunks=len(self.chunk_indexes), counts=tuple(counts.items()),
+                          count=d.count + len(pending),
+                          start=start if d.start is None else min(d.start, start),
+                          end=end if d.end is None else max(d.end, end))
         pos = self._pwrite(chunk_bytes + indexes, d.offset)
-        self.state = (replace(d, offset=pos, n_chunks=len(self.chunk_indexes),
-                              counts=tuple(counts.items()), count=span.count,
-                              start=span.start, end=span.end), [])
+        self.state = (replace(durable, offset=pos), [])  # the commit: one assignment
         self.pending_bytes = 0
         return True
 
@@ -508,7 +514,7 @@ class BagWriter:
         return sum(fw.state[0].count + len(fw.state[1]) for fw in self._files)
 
     def add_topic(self, name: str, type_name: str, qos_profiles_yaml: str = '') -> None:
-        """Declare a topic before writing to it; ``qos_profiles_yaml`` as from qos_profiles_yaml()."""
+        """Declare a topic; ``qos_profiles_yaml`` as made by qos_profiles_yaml() ('' = none)."""
         self._check_writable()
         pkg, short = _split_type(type_name)
         full = f'{pkg}/msg/{short}'
@@ -721,7 +727,11 @@ class _McapFile:
             raise BagError(f'cannot open {path}: {e.strerror}') from None
         try:
             self.size = os.fstat(self.f.fileno()).st_size
-            if self.f.read(8) != _MAGIC:
+            magic = self.f.read(8)
+            if magic != _MAGIC:
+                if len(magic) < 8 and _MAGIC.startswith(magic):  # killed while starting it
+                    self.has_summary, self.truncated = False, True
+                    return
                 raise BagError(f'{path} is not an MCAP file (bad magic)')
             self.has_summary = self._read_summary()
             self._scan()

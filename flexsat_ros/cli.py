@@ -98,7 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # Subcommands whose options live with their module: (name, module, help).
-EXTRA_COMMANDS: list[tuple[str, str, str]] = []
+EXTRA_COMMANDS: list[tuple[str, str, str]] = [
+    ('sil', 'flexsat_ros.sil', 'fly a run over ROS 2: node processes, recorded to a bag'),
+]
 
 
 def main(argv: list[str] | None = None) -> int:

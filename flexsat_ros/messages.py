@@ -21,3 +21,22 @@ CONTROLLER_STATE = 'flexsat/controller_state'  # sensor_msgs/JointState: e, ky_h
 CLOCK = '/clock'                       # rosgraph_msgs/Clock, from the plant in lockstep
 
 BODY_FRAME = 'body'
+DIAGNOSTICS = '/diagnostics'           # diagnostic_msgs/DiagnosticArray, run counters at 1 Hz and at the end
+ORBIT_FRAME = 'orbit'                  # local vertical / local horizontal frame of the reference
+
+MEASUREMENT_JOINT = 'pitch'
+CONTROLLER_STATE_NAMES = ('e', 'ky_hat', 'U_hat_1', 'U_hat_2', 'U_hat_3', 'u', 'u_unlimited', 'saturated')
+
+
+def truth_names(num_modes: int) -> list[str]:
+    """Joint names of the truth stream: pitch, the modes, the tip and the disturbance torque."""
+    return ['pitch', *(f'p{i}' for i in range(1, num_modes + 1)), 'tip', 'disturbance']
+
+
+def to_ns(stamp) -> int:
+    """builtin_interfaces/Time (or rosgraph Clock.clock) to integer nanoseconds."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def set_stamp(stamp, t_ns: int) -> None:
+    stamp.sec, stamp.nanosec = divmod(t_ns, 1_000_000_000)

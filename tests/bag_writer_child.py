@@ -1,13 +1,18 @@
 """Child process for tests/test_bag.py: writes JointState messages into a bag until stopped.
 
-usage: bag_writer_child.py BAG_DIR CHUNK_SIZE READY_AFTER [COPY_TO]
+usage: bag_writer_child.py BAG_DIR CHUNK_SIZE READY_AFTER [--max-bag-size BYTES]
+                           [--copy-to DIR] [--default-sigint]
 
 Message i has position [i] and log time 1_000_000 * (i + 1) ns. Prints "ready" after
 READY_AFTER messages, then keeps writing. SIGINT/SIGTERM set a flag: the loop stops, the
-writer closes and "closed N" is printed. A BagError from write (disk full) prints
-"error <message>", then "kept N" after closing; with COPY_TO the bag directory is copied
-there (the caller's tmpfs vanishes with its mount namespace).
+writer closes and "closed N" is printed. With --default-sigint, SIGINT keeps Python's
+KeyboardInterrupt (raised wherever the loop is, usually inside write()); it is caught
+around the loop and the writer closed the same way. A BagError from write (disk full)
+prints "error <message>", "again <message>" for one more write, then "kept N" after
+closing; --copy-to copies the bag there first (a private tmpfs vanishes with its mount
+namespace).
 """
+import argparse
 import shutil
 import signal
 import sys
@@ -24,24 +29,33 @@ TOPIC = 'flexsat/measurement'
 
 
 def main() -> int:
-    bag_dir, chunk_size, ready_after = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-    copy_to = sys.argv[4] if len(sys.argv) > 4 else None
+    ap = argparse.ArgumentParser()
+    ap.add_argument('bag_dir')
+    ap.add_argument('chunk_size', type=int)
+    ap.add_argument('ready_after', type=int)
+    ap.add_argument('--max-bag-size', type=int, default=0)
+    ap.add_argument('--copy-to')
+    ap.add_argument('--default-sigint', action='store_true')
+    args = ap.parse_args()
     stop = []
-    signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    if not args.default_sigint:
+        signal.signal(signal.SIGINT, lambda *_: stop.append(1))
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    writer = BagWriter(bag_dir, chunk_size=chunk_size)
+    writer = BagWriter(args.bag_dir, chunk_size=args.chunk_size, max_bag_size=args.max_bag_size)
     writer.add_topic(TOPIC, 'sensor_msgs/msg/JointState')
     i = 0
     try:
         while not stop:
-            msg = JointState(name=["pitch"], position=[float(i)], velocity=[0.5 * i],
+            msg = JointState(name=['pitch'], position=[float(i)], velocity=[0.5 * i],
                              effort=[0.0])
             msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(1_000_000 * (i + 1),
                                                                     1_000_000_000)
             writer.write(TOPIC, serialize_message(msg), 1_000_000 * (i + 1))
             i += 1
-            if i == ready_after:
+            if i == args.ready_after:
                 print('ready', flush=True)
+    except KeyboardInterrupt:
+        pass
     except BagError as e:
         print('error', e, flush=True)
         try:
@@ -49,12 +63,12 @@ def main() -> int:
         except BagError as again:
             print('again', again, flush=True)
         writer.close()
-        if copy_to:
-            shutil.copytree(bag_dir, copy_to)
-        print('kept', bag_info(copy_to or bag_dir).message_count, flush=True)
+        if args.copy_to:
+            shutil.copytree(args.bag_dir, args.copy_to)
+        print('kept', bag_info(args.copy_to or args.bag_dir).message_count, flush=True)
         return 0
     writer.close()
-    print('closed', i, flush=True)
+    print('closed', writer.message_count, flush=True)
     return 0
 
 

@@ -302,7 +302,7 @@ def test_other_compressions(tmp_path, compression):
 
 def test_split_by_size_gives_several_readable_files(tmp_path):
     bag_dir = tmp_path / 'big'
-    expected, _ = write_sample(bag_dir, n=300, chunk_size=4096, max_bag_size=24_000)
+    expected, _ = write_sample(bag_dir, n=400, chunk_size=8192, max_bag_size=64_000)
     md = load_metadata(bag_dir)
     files = md['relative_file_paths']
     assert len(files) >= 3 and files == [f'big_{k}.mcap' for k in range(len(files))]
@@ -316,7 +316,7 @@ def test_split_by_size_gives_several_readable_files(tmp_path):
             assert summary.statistics.message_count == entry['message_count']
             last = max(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
             data_end = last.chunk_start_offset + last.chunk_length + last.message_index_length
-            assert data_end <= 24_000  # the limit holds for the data; the summary comes on top
+            assert data_end <= 64_000  # the limit holds for the data; the summary comes on top
             assert sum(1 for _ in reader.iter_decoded_messages()) == entry['message_count']
     with AnyReader([bag_dir]) as reader:
         n = 0
@@ -393,11 +393,33 @@ def test_writer_argument_errors(tmp_path):
         BagWriter(tmp_path / 'w2', compression='gzip')
 
 
+def test_truncated_file_reads_a_prefix_at_every_cut(tmp_path):
+    """A file cut at any byte (as a killed writer leaves it) reads as a prefix, no error."""
+    src = tmp_path / 'whole'
+    with BagWriter(src, chunk_size=400) as w:
+        w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
+        for i in range(60):
+            w.write('/clock', serialize_message(Clock(clock=stamp(i))), i)
+    full = (src / 'whole_0.mcap').read_bytes()
+    cut_dir = tmp_path / 'cut'
+    shutil.copytree(src, cut_dir)
+    (cut_dir / 'whole_0.mcap').rename(cut_dir / 'cut_0.mcap')
+    (cut_dir / 'metadata.yaml').unlink()
+    last = 0
+    for cut in list(range(0, 40)) + list(range(40, len(full), 23)):
+        (cut_dir / 'cut_0.mcap').write_bytes(full[:cut])
+        times = [m.log_time_ns for m in read_bag(cut_dir)]
+        assert times == list(range(len(times))), cut
+        assert len(times) >= last
+        last = len(times)
+    assert last == 60 and bag_info(cut_dir).message_count == 60
+
+
 # ------------------------------------------------------------------------ child processes
 
-def start_child(bag_dir, chunk_size=2048, ready_after=2000, copy_to=None, prefix=()):
-    args = [*prefix, sys.executable, str(CHILD), str(bag_dir), str(chunk_size),
-            str(ready_after)] + ([str(copy_to)] if copy_to else [])
+def start_child(bag_dir, *options, chunk_size=2048, ready_after=2000):
+    args = [sys.executable, str(CHILD), str(bag_dir), str(chunk_size), str(ready_after),
+            *options]
     return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -413,41 +435,49 @@ def positions(bag_dir):
     return [deserialize_message(m.data, JointState).position[0] for m in read_bag(bag_dir)]
 
 
-def test_sigkill_leaves_bag_readable_to_last_chunk(tmp_path):
+@pytest.mark.parametrize('options', [(), ('--max-bag-size', '40000')], ids=['one', 'split'])
+def test_sigkill_leaves_bag_readable_to_last_chunk(tmp_path, options):
     bag_dir = tmp_path / 'killed'
-    proc = start_child(bag_dir)
+    proc = start_child(bag_dir, *options)
     try:
         wait_ready(proc)
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
     assert proc.returncode == -signal.SIGKILL
-    listed = load_metadata(bag_dir)['message_count']
+    md = load_metadata(bag_dir)
     got = positions(bag_dir)
     # every message up to the last complete chunk, in order; metadata.yaml counts those
     # (it may lag by the one chunk written just before the kill)
     assert got == [float(i) for i in range(len(got))]
-    assert 2000 - 100 <= listed <= len(got) <= listed + 2048 // 40
+    assert 2000 - 100 <= md['message_count'] <= len(got) <= md['message_count'] + 2048 // 40
+    files = sorted(bag_dir.glob('*.mcap'), key=lambda p: int(p.stem.split('_')[-1]))
+    assert [p.name for p in files] == md['relative_file_paths']
+    assert len(files) >= 2 if options else len(files) == 1
     info = bag_info(bag_dir)
     assert not info.complete and info.message_count == len(got)
-    mcap_file = bag_dir / 'killed_0.mcap'
-    with open(mcap_file, 'rb') as f:
+    with open(files[-1], 'rb') as f:
         with pytest.raises(Exception):
             SeekingReader(f).get_summary()  # no footer
-    streamed = 0
-    with open(mcap_file, 'rb') as f:
-        try:
-            for record in StreamReader(f).records:
-                streamed += isinstance(record, Message)
-        except Exception:
-            pass  # the stream ends in the middle of a record
+    streamed = 0  # the mcap library's stream reader reads the same messages
+    for path in files:
+        with open(path, 'rb') as f:
+            try:
+                for record in StreamReader(f).records:
+                    streamed += isinstance(record, Message)
+            except Exception:
+                assert path == files[-1]  # only the last file ends inside a record
     assert streamed == len(got)
 
 
-@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
-def test_signal_stop_finalizes_bag(tmp_path, sig):
+@pytest.mark.parametrize('sig, options', [(signal.SIGINT, ()), (signal.SIGTERM, ()),
+                                          (signal.SIGINT, ('--default-sigint',))],
+                         ids=['SIGINT', 'SIGTERM', 'KeyboardInterrupt'])
+def test_signal_stop_finalizes_bag(tmp_path, sig, options):
+    """Also when KeyboardInterrupt lands inside BagWriter.write(): close() finishes the
+    file with every message whose write() returned (and maybe the interrupted one)."""
     bag_dir = tmp_path / 'stopped'
-    proc = start_child(bag_dir)
+    proc = start_child(bag_dir, *options)
     try:
         wait_ready(proc)
         proc.send_signal(sig)
@@ -477,7 +507,7 @@ def test_disk_full_raises_bag_error_and_keeps_data(tmp_path):
     mnt, copy = tmp_path / 'small_fs', tmp_path / 'copy'
     mnt.mkdir()
     script = (f'mount -t tmpfs -o size=256k none "{mnt}" && exec "{sys.executable}" "{CHILD}" '
-              f'"{mnt}/full" 4096 999999999 "{copy}"')
+              f'"{mnt}/full" 4096 999999999 --copy-to "{copy}"')
     run = subprocess.run(['unshare', '-r', '-m', 'sh', '-c', script], capture_output=True,
                          text=True, timeout=60)
     assert run.returncode == 0, run.stderr[-3000:]

@@ -59,57 +59,87 @@ class PlantIntegrator:
         Z[:n_x, n_X + 2:n_X + 2 + n_q] = Bg    # g(t_0)
         Z[n_X + 2:n_X + 2 + n_q, n_X + 2 + n_q:] = np.eye(n_q) / h  # g slope
         E = scipy.linalg.expm(Z * h)
-        self.Phi = E[:n_X, :n_X].copy()
-        self.G_in = E[:n_X, n_X:n_X + 2 + n_q].copy()    # acts on [u, w, g]
-        self.G1 = E[:n_X, n_X + 2 + n_q:].copy()         # acts on (g_end - g_start)
-        self._z = np.zeros(2 + n_q)
+        Phi = E[:n_X, :n_X]
+        G_in = E[:n_X, n_X:n_X + 2]                  # acts on [u, w]
+        G0 = E[:n_X, n_X + 2:n_X + 2 + n_q]          # acts on g at the substep start
+        G1 = E[:n_X, n_X + 2 + n_q:]                 # acts on g_end - g_start
+        # g = [g_psi, beta Mpp p + gm m_psip]: linear in (g_psi, gm, beta p), so one matrix takes the
+        # predictor from [X, u, w, g_psi, gm, beta p] and one the corrector from their differences.
+        self._W = np.hstack([Phi, G_in, G0[:, :1], G0[:, 1:] @ sc.m_psip[:, None], G0[:, 1:] @ sc.Mpp])
+        self._V = np.hstack([G1[:, :1], G1[:, 1:] @ sc.m_psip[:, None], G1[:, 1:] @ sc.Mpp])
+        self._buf = np.zeros(n_X + 4 + sc.N)
+        self._dbuf = np.zeros(2 + sc.N)
+        self._n_X = n_X
 
         sp = sc.params
+        N = sc.N
         w = sc.w
         self._w0 = float(w[0])
         self._wp_m = float(w[1:] @ sc.m_psip)
-        self._kw = sc.Kpp @ w[1:]
-        self._cw = sc.Cpp @ w[1:]
-        self._mw = sc.Mpp @ w[1:]
-        self._J1, self._Om = sp.J1, sp.Omega
+        # One product with X gives every linear functional g needs:
+        # [Mpp p, m_psip . p, (Mpp w_p) . p, (Kpp w_p) . p, (Cpp w_p) . p_dot]
+        R = np.zeros((N + 4, n_X))
+        R[:N, 1:N + 1] = sc.Mpp
+        R[N, 1:N + 1] = sc.m_psip
+        R[N + 1, 1:N + 1] = sc.Mpp @ w[1:]
+        R[N + 2, 1:N + 1] = sc.Kpp @ w[1:]
+        R[N + 3, N + 2:2 * N + 2] = sc.Cpp @ w[1:]
+        self._R = R
+        self._J1, self._Om, self._N = sp.J1, sp.Omega, N
 
-    def _g(self, X: np.ndarray, u: float) -> np.ndarray:
-        """The nonlinear generalized force g(X, u) of eq. (2) beyond the linear model (13)."""
-        sc, N = self.sc, self.sc.N
-        psi, psid, d = X[0], X[N + 1], X[2 * N + 2]
-        p, pd = X[1:N + 1], X[N + 2:2 * N + 2]
+    def _g(self, X: np.ndarray, u: float) -> tuple[float, float, float]:
+        """The nonlinear generalized force of eq. (2) beyond the linear model (13), as
+        g = [g_psi, beta Mpp p + gm m_psip]: returns (g_psi, gm, beta)."""
+        N = self._N
+        psi, psid, d = float(X[0]), float(X[N + 1]), float(X[2 * N + 2])
+        r = self._R @ X[:2 * N + 3]
+        Mp = r[:N]
+        s = float(Mp @ X[1:N + 1])
+        pMpd = float(Mp @ X[N + 2:2 * N + 2])
+        mp, mwp, kwp, cwpd = float(r[N]), float(r[N + 1]), float(r[N + 2]), float(r[N + 3])
         Om = self._Om
         Om2 = Om * Om
         s2, c2, s1 = math.sin(2.0 * psi), math.cos(2.0 * psi), math.sin(psi)
-        Mp = sc.Mpp @ p
-        s = float(p @ Mp)
-        h_psi = (-3.0 * Om2 * s2 * (self._J1 - 0.5 * s) - 2.0 * (psid + Om) * float(Mp @ pd)
-                 - 3.0 * Om2 * c2 * float(sc.m_psip @ p))
+        h_psi = -3.0 * Om2 * s2 * (self._J1 - 0.5 * s) - 2.0 * (psid + Om) * pMpd - 3.0 * Om2 * c2 * mp
         beta = psid * psid + 2.0 * Om * psid + 3.0 * Om2 * s1 * s1
+        gm = -1.5 * Om2 * s2
         # w' F, the psi-acceleration the linear model would give; F = -K q - C q_dot + h + e0 (u + d).
-        wF = (self._w0 * (u + d + h_psi) - 1.5 * Om2 * s2 * self._wp_m + beta * float(self._mw @ p)
-              - float(self._kw @ p) - float(self._cw @ pd))
-        c = s / (1.0 + s * self._w0)
-        g = beta * Mp
-        g -= 1.5 * Om2 * s2 * sc.m_psip
-        return np.concatenate(((h_psi - c * wF,), g))
+        wF = self._w0 * (u + d + h_psi) + gm * self._wp_m + beta * mwp - kwp - cwpd
+        return h_psi - s / (1.0 + s * self._w0) * wF, gm, beta
+
+    def g(self, X: np.ndarray, u: float) -> np.ndarray:
+        """g(X, u) as a vector of generalized forces (for checks; advance uses the factored form)."""
+        g_psi, gm, beta = self._g(X, u)
+        N = self._N
+        return np.concatenate(((g_psi,), beta * (self.sc.Mpp @ X[1:N + 1]) + gm * self.sc.m_psip))
 
     def advance(self, X: np.ndarray, u: float, w: float = 0.0) -> np.ndarray:
         """State one period later, u and w held. Raises NonFiniteError instead of integrating NaN/inf."""
         if not (math.isfinite(u) and math.isfinite(w)):
             raise NonFiniteError(f'non-finite input to the plant: u={u!r}, w={w!r}')
-        if not np.all(np.isfinite(X)):
+        # A sum is finite only if every element is (NaN and inf propagate).
+        if not math.isfinite(float(X.sum())):
             raise NonFiniteError('non-finite plant state')
-        z = self._z
-        z[0], z[1] = u, w
+        n_X, N, buf, dbuf = self._n_X, self._N, self._buf, self._dbuf
+        buf[:n_X] = X
+        buf[n_X] = u
+        buf[n_X + 1] = w
         for _ in range(self.substeps):
-            g0 = self._g(X, u)
-            z[2:] = g0
-            Xa = self.Phi @ X + self.G_in @ z
-            X = Xa + self.G1 @ (self._g(Xa, u) - g0)
-        if not np.all(np.isfinite(X)):
+            g_psi, gm, beta = self._g(buf, u)
+            buf[n_X + 2] = g_psi
+            buf[n_X + 3] = gm
+            np.multiply(buf[1:N + 1], beta, out=buf[n_X + 4:])
+            Xa = self._W @ buf
+            g_psi1, gm1, beta1 = self._g(Xa, u)
+            dbuf[0] = g_psi1 - g_psi
+            dbuf[1] = gm1 - gm
+            np.multiply(Xa[1:N + 1], beta1, out=dbuf[2:])
+            dbuf[2:] -= buf[n_X + 4:]
+            Xa += self._V @ dbuf
+            buf[:n_X] = Xa
+        if not math.isfinite(float(Xa.sum())):
             raise NonFiniteError('the plant state became non-finite (diverged)')
-        return X
+        return Xa
 
 
 def initial_state(sc: Spacecraft, psi0: float = 0.0) -> np.ndarray:

@@ -1,0 +1,1 @@
+"""Thin rclpy adapters over the pure model: topics, parameters, time and logging."""

@@ -1,0 +1,81 @@
+"""Declare a node's parameters from the table in flexsat_ros.params, and validate every change.
+
+Descriptors carry the description, the accepted range and read-only where the table says so; the
+on-set callback rejects a bad value with the table's reason and leaves the running value untouched.
+"""
+from __future__ import annotations
+
+import math
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.parameter import Parameter
+
+from .. import params
+
+_TYPES = {
+    'float': ParameterType.PARAMETER_DOUBLE,
+    'int': ParameterType.PARAMETER_INTEGER,
+    'bool': ParameterType.PARAMETER_BOOL,
+    'str': ParameterType.PARAMETER_STRING,
+    'float[3]': ParameterType.PARAMETER_DOUBLE_ARRAY,
+}
+
+
+class StartupParameterError(Exception):
+    """A node started with a parameter value outside its range."""
+
+
+def descriptor(p: params.Param) -> ParameterDescriptor:
+    d = ParameterDescriptor(
+        name=p.name, type=_TYPES[p.kind],
+        description=f'{p.description} [{p.unit}] (paper: {p.symbol})',
+        additional_constraints=f'accepted: {p.range_text()}' + ('' if p.live else '; read-only while running'),
+        read_only=not p.live)
+    # ROS ranges are closed and finite: declare them only where the table's range is.
+    if p.low is not None and p.high is not None and not (p.low_open or p.high_open):
+        if p.kind == 'int':
+            d.integer_range = [IntegerRange(from_value=int(p.low), to_value=int(p.high), step=1)]
+        elif p.kind == 'float' and math.isfinite(p.low) and math.isfinite(p.high):
+            d.floating_point_range = [FloatingPointRange(from_value=float(p.low), to_value=float(p.high),
+                                                         step=0.0)]
+    return d
+
+
+def declare(node, node_name: str) -> dict:
+    """Declare the table's parameters of ``node_name`` on ``node``; return their validated values.
+
+    Raises StartupParameterError naming the parameter if an override (-p, params file) is invalid.
+    """
+    table = [p for p in params.TABLE if p.node == node_name]
+    node.add_on_set_parameters_callback(lambda changes: validate(changes))
+    values = {}
+    for p in table:
+        try:
+            param = node.declare_parameter(p.name, p.default, descriptor(p))
+        except Exception as exc:  # rclpy raises several types for a bad override; report them alike
+            raise StartupParameterError(f'{p.name}: {exc}') from None
+        values[p.name] = _value(param)
+    return values
+
+
+def _value(param: Parameter):
+    v = param.value
+    return [float(x) for x in v] if param.type_ == Parameter.Type.DOUBLE_ARRAY else v
+
+
+def validate(changes: list[Parameter]) -> SetParametersResult:
+    """The on-set callback: every change of a table parameter must pass the table's check."""
+    for param in changes:
+        if param.name not in params.BY_NAME:
+            continue
+        try:
+            params.check(param.name, _value(param))
+        except params.ParameterError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+    return SetParametersResult(successful=True)
+
+
+def changed_values(changes: list[Parameter]) -> dict:
+    """The table parameters among ``changes``, as plain values (for post-set callbacks)."""
+    return {p.name: _value(p) for p in changes if p.name in params.BY_NAME}

@@ -1,0 +1,408 @@
+"""The recorder node: writes the run's topics, serialized as they arrive, to a rosbag2 MCAP bag.
+
+    ros2 run flexsat_ros recorder --bag DIR [--topics T ...] [--run-params FILE] [...]
+    flexsat record --bag DIR ...
+    python -m flexsat_ros.nodes.recorder --ros-args -p bag:=DIR -p run_params_file:=FILE
+
+Subscriptions are raw (CDR bytes, never decoded), reliable, volatile, with a deep history
+(``qos_depth``) so a burst never overflows them; they exist before anything else happens, and then
+one line ``recording N topics to DIR`` is printed (``flexsat sil`` waits for it). Default topics:
+every flexsat topic of :mod:`flexsat_ros.messages` plus /clock, /diagnostics, /parameter_events and
+/rosout; ``topics`` lists others (``name`` or ``name:pkg/msg/Type``; an unknown type is taken from
+the graph once a publisher appears).
+
+Per message: log time = receive time (wall clock ns, the middleware's reception timestamp),
+publish time = the message's leading builtin_interfaces/Time (every recorded type starts with a
+stamp; read from the CDR bytes after the 4-byte encapsulation header), else the receive time.
+A topic enters the bag with its first message, with the QoS its publishers offer (what ``ros2 bag``
+records); topics that never got a message are added, with their publishers' QoS if any, at the end.
+
+The open chunk is flushed every ``flush_period`` seconds, so SIGKILL loses at most that much.
+SIGINT/SIGTERM: messages already received are drained, the bag is finalized, its path and
+per-topic counts printed. ``run_params_file`` (a ROS params YAML with the run's resolved
+parameters) and ``run_case`` are embedded in the bag metadata ``custom_data`` (keys
+:data:`RUN_PARAMS_KEY`, :data:`RUN_CASE_KEY`) for `flexsat report` and `flexsat regress`.
+Errors (bag exists, disk full, unreadable run params) are one line and exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib
+import inspect
+import os
+import signal
+import struct
+import sys
+import time
+
+import rclpy
+import rclpy.executors
+import rclpy.utilities
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType)
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from .. import bag as bagmod
+from .. import messages as m
+
+RUN_PARAMS_KEY = 'flexsat_ros/run_params'   # custom_data: the run's params YAML text
+RUN_CASE_KEY = 'flexsat_ros/case'           # custom_data: case name (A1, ...) if given
+RECORDER_KEY = 'flexsat_ros/recorder'       # custom_data: who recorded, when
+
+#: Recorded by default: topic -> type name.
+DEFAULT_TOPICS = {
+    m.MEASUREMENT: 'sensor_msgs/msg/JointState',
+    m.REFERENCE: 'geometry_msgs/msg/Vector3Stamped',
+    m.TORQUE: 'geometry_msgs/msg/WrenchStamped',
+    m.TRUTH: 'sensor_msgs/msg/JointState',
+    m.CONTROLLER_STATE: 'sensor_msgs/msg/JointState',
+    m.CLOCK: 'rosgraph_msgs/msg/Clock',
+    m.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
+    '/parameter_events': 'rcl_interfaces/msg/ParameterEvent',
+    '/rosout': 'rcl_interfaces/msg/Log',
+}
+
+DRAIN_IDLE = 0.1     # s without a new message that ends the drain after a stop signal
+DRAIN_MAX = 2.0      # s at most spent draining
+
+
+class StartupError(Exception):
+    """Bad configuration or an unusable bag directory: one line, exit status 2."""
+
+
+def message_class(type_name: str):
+    """The Python class of 'pkg/msg/Type' (or 'pkg/Type'); StartupError if not installed."""
+    parts = type_name.split('/')
+    if len(parts) == 2:
+        parts = [parts[0], 'msg', parts[1]]
+    if len(parts) != 3 or parts[1] != 'msg' or not all(parts):
+        raise StartupError(f'not a message type name: {type_name!r} (want pkg/msg/Type)')
+    try:
+        return getattr(importlib.import_module(f'{parts[0]}.msg'), parts[2])
+    except (ImportError, AttributeError):
+        raise StartupError(f'message type {type_name} is not installed') from None
+
+
+def type_name_of(cls) -> str:
+    return f'{cls.__module__.split(".")[0]}/msg/{cls.__name__}'
+
+
+def leading_stamp_ns(data: bytes) -> int | None:
+    """The builtin_interfaces/Time a CDR message starts with, in ns; None if it cannot be one."""
+    if len(data) < 12:
+        return None
+    sec, nsec = struct.unpack_from('<iI' if data[1] & 1 else '>iI', data, 4)
+    if sec < 0 or nsec >= 1_000_000_000:
+        return None
+    return sec * 1_000_000_000 + nsec
+
+
+class RunBagWriter(bagmod.BagWriter):
+    """BagWriter whose metadata (metadata.yaml and the MCAP rosbag2 record) carries custom_data."""
+
+    def __init__(self, bag_dir, *, custom_data: dict[str, str] | None = None, **kwargs):
+        self._custom_data = {str(k): str(v) for k, v in (custom_data or {}).items()}
+        super().__init__(bag_dir, **kwargs)
+
+    def _metadata(self) -> dict:
+        meta = super()._metadata()
+        if self._custom_data:
+            meta['custom_data'] = dict(self._custom_data)
+        return meta
+
+
+def make_writer(bag_dir, custom_data: dict, **kwargs) -> bagmod.BagWriter:
+    """A BagWriter with ``custom_data`` (uses BagWriter's own option once it has one)."""
+    if 'custom_data' in inspect.signature(bagmod.BagWriter.__init__).parameters:
+        return bagmod.BagWriter(bag_dir, custom_data=custom_data, **kwargs)
+    return RunBagWriter(bag_dir, custom_data=custom_data, **kwargs)
+
+
+def _descriptor(name, ptype, description, *, int_range=None, float_range=None):
+    d = ParameterDescriptor(name=name, type=ptype, description=description, read_only=True)
+    if int_range:
+        d.integer_range = [IntegerRange(from_value=int_range[0], to_value=int_range[1], step=1)]
+    if float_range:
+        d.floating_point_range = [FloatingPointRange(from_value=float(float_range[0]),
+                                                     to_value=float(float_range[1]), step=0.0)]
+    return d
+
+
+_T = ParameterType
+#: The recorder's parameters: name -> (default, descriptor). All read-only (fixed at start).
+PARAMETERS = {
+    'bag': ('', _descriptor('bag', _T.PARAMETER_STRING,
+                            'bag directory to create (must not exist); empty: '
+                            'flexsat_<date>-<time> in the working directory')),
+    'topics': ([''], _descriptor('topics', _T.PARAMETER_STRING_ARRAY,
+                                 'topics to record, "name" or "name:pkg/msg/Type"; empty: every '
+                                 'flexsat topic, /clock, /diagnostics, /parameter_events, /rosout')),
+    'compression': ('zstd', _descriptor('compression', _T.PARAMETER_STRING,
+                                        'MCAP chunk compression: zstd, lz4 or none')),
+    'chunk_size': (bagmod.DEFAULT_CHUNK_SIZE, _descriptor(
+        'chunk_size', _T.PARAMETER_INTEGER, 'uncompressed bytes of messages per chunk [B]',
+        int_range=(1024, 1 << 30))),
+    'max_bag_size': (0, _descriptor('max_bag_size', _T.PARAMETER_INTEGER,
+                                    'split: start a new file before this size [B]; 0: no limit',
+                                    int_range=(0, 1 << 62))),
+    'max_bag_duration': (0.0, _descriptor('max_bag_duration', _T.PARAMETER_DOUBLE,
+                                          'split: start a new file after this span of log time '
+                                          '[s]; 0: no limit', float_range=(0.0, 1e9))),
+    'flush_period': (1.0, _descriptor('flush_period', _T.PARAMETER_DOUBLE,
+                                      'write the open chunk at least this often [s] (what a '
+                                      'SIGKILL can lose)', float_range=(0.01, 3600.0))),
+    'qos_depth': (10000, _descriptor('qos_depth', _T.PARAMETER_INTEGER,
+                                     'history depth of each subscription [messages]',
+                                     int_range=(1, 1_000_000))),
+    'run_params_file': ('', _descriptor('run_params_file', _T.PARAMETER_STRING,
+                                        "ROS params YAML of the run's resolved parameters, "
+                                        'embedded in the bag metadata (custom_data)')),
+    'run_case': ('', _descriptor('run_case', _T.PARAMETER_STRING,
+                                 'case name (A1, ...) embedded in the bag metadata')),
+}
+
+
+def _params_from_options(opts) -> list[Parameter]:
+    """Command-line options as parameter overrides (they win over --ros-args -p)."""
+    out = []
+    for opt, name, kind in (('bag', 'bag', str), ('compression', 'compression', str),
+                            ('chunk_size', 'chunk_size', int), ('max_bag_size', 'max_bag_size', int),
+                            ('max_bag_duration', 'max_bag_duration', float),
+                            ('flush_period', 'flush_period', float),
+                            ('run_params', 'run_params_file', str), ('case', 'run_case', str)):
+        value = getattr(opts, opt)
+        if value is not None:
+            out.append(Parameter(name, value=kind(value)))
+    if opts.topics:
+        out.append(Parameter('topics', value=list(opts.topics)))
+    return out
+
+
+class RecorderNode(Node):
+    def __init__(self, *, parameter_overrides=(), **kwargs):
+        super().__init__('recorder', parameter_overrides=list(parameter_overrides), **kwargs)
+        v = {}
+        for name, (default, desc) in PARAMETERS.items():
+            try:
+                v[name] = self.declare_parameter(name, default, desc).value
+            except Exception as exc:  # type mismatch or out of range in an override
+                raise StartupError(f'parameter {name}: {exc}') from None
+        self.values = v
+        if v['compression'] not in ('zstd', 'lz4', 'none'):
+            raise StartupError(f"compression: {v['compression']!r} is not one of zstd, lz4, none")
+        self.bag_dir = v['bag'] or datetime.datetime.now().strftime('flexsat_%Y%m%d-%H%M%S')
+        custom = {RECORDER_KEY: f'flexsat_ros recorder, started '
+                                f'{datetime.datetime.now().astimezone().isoformat(timespec="seconds")}'}
+        if v['run_params_file']:
+            try:
+                with open(v['run_params_file'], encoding='utf-8') as f:
+                    custom[RUN_PARAMS_KEY] = f.read()
+            except OSError as exc:
+                raise StartupError(f'run_params_file {v["run_params_file"]}: {exc.strerror}') from None
+        if v['run_case']:
+            custom[RUN_CASE_KEY] = v['run_case']
+        wanted = self._wanted_topics([t for t in v['topics'] if t])
+
+        self.qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=v['qos_depth'],
+                              reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.VOLATILE)
+        self.counts: dict[str, int] = {}
+        self.types: dict[str, str] = {}
+        self._in_bag: set[str] = set()
+        self._pending_types: dict[str, None] = {}   # names waiting for a publisher to tell the type
+        self.received = 0
+        self.closed = False
+        try:
+            self.writer = make_writer(self.bag_dir, custom, compression=v['compression'],
+                                      chunk_size=v['chunk_size'], max_bag_size=v['max_bag_size'],
+                                      max_bag_duration=v['max_bag_duration'])
+        except bagmod.BagError as exc:
+            raise StartupError(str(exc)) from None
+        for name, type_name in wanted.items():
+            if type_name is None:
+                self._pending_types[name] = None
+            else:
+                self._subscribe(name, type_name)
+        if self._pending_types:
+            self._type_timer = self.create_timer(0.1, self._discover_types)
+
+    def _wanted_topics(self, requested: list[str]) -> dict[str, str | None]:
+        """Resolved topic name -> type name (None: to be discovered)."""
+        known = {self.resolve_topic_name(k): t for k, t in DEFAULT_TOPICS.items()}
+        if not requested:
+            return known
+        out: dict[str, str | None] = {}
+        for item in requested:
+            name, _, type_name = item.partition(':')
+            try:
+                resolved = self.resolve_topic_name(name)
+            except Exception:
+                raise StartupError(f'not a valid topic name: {name!r}') from None
+            if type_name:
+                message_class(type_name)  # fail now if not installed
+            out[resolved] = type_name or known.get(resolved)
+        return out
+
+    # --- subscriptions ---------------------------------------------------------------------------
+    def _subscribe(self, name: str, type_name: str) -> None:
+        cls = message_class(type_name)
+        self.types[name] = type_name_of(cls)
+        self.counts[name] = 0
+        qos = self.qos
+        if name == '/rosout':   # its publishers keep recent logs for late joiners: take them
+            qos = QoSProfile(history=qos.history, depth=qos.depth, reliability=qos.reliability,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.create_subscription(cls, name, self._callback(name), qos, raw=True)
+
+    def _callback(self, topic: str):
+        writer, counts = self.writer, self.counts
+
+        def on_message(data, info):
+            recv = info.get('received_timestamp') or time.time_ns()
+            if topic not in self._in_bag:
+                self._add_to_bag(topic)
+            pub = leading_stamp_ns(data)
+            writer.write(topic, data, recv, recv if pub is None else pub)
+            counts[topic] += 1
+            self.received += 1
+        return on_message
+
+    def _offered_qos(self, topic: str) -> str:
+        try:
+            infos = self.get_publishers_info_by_topic(topic)
+        except Exception:
+            infos = []
+        return bagmod.qos_profiles_yaml(*(i.qos_profile for i in infos)) if infos else ''
+
+    def _add_to_bag(self, topic: str) -> None:
+        self.writer.add_topic(topic, self.types[topic], self._offered_qos(topic))
+        self._in_bag.add(topic)
+
+    def _discover_types(self) -> None:
+        graph = dict(self.get_topic_names_and_types())
+        for name in list(self._pending_types):
+            types = graph.get(name)
+            if not types:
+                continue
+            del self._pending_types[name]
+            if len(types) > 1:
+                self.get_logger().warning(f'{name} has several types {types}: recording {types[0]}')
+            try:
+                self._subscribe(name, types[0])
+            except StartupError as exc:
+                self.get_logger().error(f'{name}: {exc}; not recorded')
+                continue
+            self.get_logger().info(f'recording {name} ({types[0]})')
+        if not self._pending_types:
+            self._type_timer.cancel()
+
+    # --- end -------------------------------------------------------------------------------------
+    def finalize(self) -> None:
+        """Add the topics that got no message (so the bag lists every recorded topic), close."""
+        for topic in self.types:
+            if topic not in self._in_bag:
+                self._add_to_bag(topic)
+        self.writer.close()
+        self.closed = True
+
+    def summary(self) -> str:
+        complete = 'complete' if self.closed else 'incomplete'
+        lines = [f'recorded {self.received} messages to {self.bag_dir} ({complete}, '
+                 f'{len(self.writer.files)} file(s))']
+        width = max((len(t) for t in self.counts), default=0)
+        for topic in sorted(self.counts):
+            lines.append(f'  {topic:<{width}}  {self.counts[topic]}')
+        for topic in self._pending_types:
+            lines.append(f'  {topic:<{width}}  (never published: not recorded)')
+        return '\n'.join(lines)
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description='Record flexsat topics to a rosbag2 MCAP '
+                                 'bag (options override --ros-args -p parameters).')
+    ap.add_argument('--bag', '-o', help='bag directory to create (must not exist)')
+    ap.add_argument('--topics', nargs='+', metavar='TOPIC',
+                    help='topics to record ("name" or "name:pkg/msg/Type"); default: the run\'s')
+    ap.add_argument('--compression', choices=('zstd', 'lz4', 'none'))
+    ap.add_argument('--chunk-size', type=int, metavar='BYTES')
+    ap.add_argument('--max-bag-size', type=int, metavar='BYTES', help='split files by size')
+    ap.add_argument('--max-bag-duration', type=float, metavar='S', help='split files by duration')
+    ap.add_argument('--flush-period', type=float, metavar='S')
+    ap.add_argument('--run-params', metavar='FILE', help='params YAML of the run, embedded in the bag')
+    ap.add_argument('--case', help='case name (A1, ...) embedded in the bag')
+    return ap
+
+
+def main(args=None):
+    args = list(sys.argv if args is None else args)
+    prog = args[0] if args else 'recorder'
+    prog = prog if ' ' in prog else os.path.basename(prog)
+    opts = build_parser(prog).parse_args(rclpy.utilities.remove_ros_args(args)[1:])
+
+    stop = {'signals': 0}
+
+    def on_signal(signum, frame):
+        stop['signals'] += 1
+        if stop['signals'] > 1:        # a second signal: stop draining, finalize now
+            raise KeyboardInterrupt
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    node = executor = None
+    status = 0
+    try:
+        node = RecorderNode(parameter_overrides=_params_from_options(opts))
+        executor = rclpy.executors.SingleThreadedExecutor()
+        executor.add_node(node)
+        print(f'recording {len(node.types) + len(node._pending_types)} topics to {node.bag_dir}',
+              flush=True)
+        period = node.values['flush_period']
+        next_flush = time.monotonic() + period
+        while not stop['signals'] and rclpy.ok():
+            executor.spin_once(timeout_sec=min(0.1, period))
+            now = time.monotonic()
+            if now >= next_flush:
+                node.writer.flush()
+                next_flush = now + period
+        # Drain what the middleware already holds, then finalize.
+        deadline = time.monotonic() + DRAIN_MAX
+        last, idle_since = node.received, time.monotonic()
+        while rclpy.ok() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.02)
+            now = time.monotonic()
+            if node.received != last:
+                last, idle_since = node.received, now
+            elif now - idle_since >= DRAIN_IDLE:
+                break
+    except KeyboardInterrupt:
+        pass
+    except StartupError as exc:
+        print(f'{prog}: error: {exc}', file=sys.stderr, flush=True)
+        status = 2
+    except bagmod.BagError as exc:
+        print(f'{prog}: error: {exc}', file=sys.stderr, flush=True)
+        status = 2
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        if node is not None:
+            try:
+                node.finalize()
+            except bagmod.BagError as exc:
+                if status == 0:
+                    print(f'{prog}: error: {exc}', file=sys.stderr, flush=True)
+                status = 2
+            print(node.summary(), flush=True)
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,264 @@
+"""Faults of the running loop: lost torques, bad torques, saturation, a killed controller, a restarted
+plant, and the realtime clock. Real processes over real DDS; each test runs in a namespace of its own
+(topics, services and /clock), so even a SIGKILLed node's stale endpoints reach no other test.
+
+Where the test plays the controller (tests.rosclient.Responder) the plant's states are compared with
+the pure PlantModel stepped with the torque the plant should have applied: the fault handling is then
+checked exactly, not just counted.
+"""
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from flexsat_ros import messages as m
+from flexsat_ros import params
+from flexsat_ros.model.loop import PlantModel, num_samples, period_ns, simulate
+from rosclient import (Loop, Responder, compare_with_simulate, node_args, plant_status, rel_dev,  # noqa: F401
+                       ros, topic, truth_arrays, wait_exit, write_params)
+
+pytestmark = pytest.mark.ros
+
+CONFIG = Path(__file__).resolve().parents[1] / 'config'
+A1 = params.resolve(str(CONFIG / 'A1.yaml'))
+
+
+def expected_states(values: dict, applied: list[float]) -> np.ndarray:
+    """PlantModel's states t_0..t_K when it is stepped with ``applied``."""
+    plant = PlantModel(values)
+    X = [plant.X.copy()]
+    for u in applied:
+        plant.step(u)
+        X.append(plant.X.copy())
+    return np.array(X)
+
+
+def truth_of(inbox, values: dict):
+    """(X, u applied) from a complete truth stream t_0..t_K."""
+    K, T = num_samples(values), period_ns(values['rate_hz'])
+    by = inbox.by_stamp()
+    assert sorted(by) == [k * T for k in range(K + 1)], f'truth stamps: {len(by)} of {K + 1}'
+    _, X, u, _ = truth_arrays([by[k * T] for k in range(K + 1)], values['num_modes'])
+    return X, u
+
+
+def check_states(X, values, applied, what):
+    want = expected_states(values, applied)
+    assert np.all(np.isfinite(X)), f'{what}: non-finite state'
+    dev = max(rel_dev(X[:, i], want[:, i]) for i in range(X.shape[1]) if np.any(want[:, i]))
+    assert dev <= 1e-12, f'{what}: states differ from PlantModel with the expected torques by {dev:.2e}'
+    return dev
+
+
+def fault_warnings(text: str, phrase: str) -> int:
+    return sum(1 for line in text.splitlines() if '[WARN]' in line and phrase in line)
+
+
+# --- (a) lost torques ----------------------------------------------------------------------------------
+def test_timeouts_hold_and_zero_and_no_controller(procs, ros, tmp_path):
+    """/hold, /zero: we answer the first n samples with known torques, then go silent and set
+    torque_timeout 0.05 s: every later sample times out, the plant holds the last torque (hold) or
+    applies 0 (zero), and the run ends. /alone: no controller at all, torque_timeout 0.05 s from the
+    start, started through ~/start: every sample times out and the run still ends."""
+    n = 10
+    values = dict(A1, duration=0.4, torque_timeout=20.0)
+    K, T = num_samples(values), period_ns(values['rate_hz'])
+    answers = [5.0 + 0.5 * k for k in range(n)]
+    truth, plants, responders = {}, {}, {}
+    diag = ros.subscribe(DiagnosticArray, m.DIAGNOSTICS)
+    for action in ('hold', 'zero'):
+        ns = f'/{action}'
+        truth[action] = ros.subscribe(JointState, topic(m.TRUTH, ns))
+        responders[action] = Responder(ros, T, lambda k: answers[k] if k < n else None, ns=ns)
+        pfile = write_params(tmp_path / f'{action}.yaml', dict(values, timeout_action=action))
+        plants[action] = procs.start_node('plant', node_args(pfile, ns=ns), name=f'plant-{action}')
+    alone = dict(values, duration=0.3, torque_timeout=0.05)
+    truth['alone'] = ros.subscribe(JointState, topic(m.TRUTH, '/alone'))
+    plants['alone'] = procs.start_node(
+        'plant', node_args(write_params(tmp_path / 'alone.yaml', alone), 'min_subscribers:=0', ns='/alone'),
+        name='plant-alone')
+    ros.wait_matched(truth['alone'].sub)
+    resp = ros.call(Trigger, '/alone/plant/start', Trigger.Request())
+    assert resp.success and resp.message == 'started', resp.message
+    for action in ('hold', 'zero'):
+        ros.wait_for(lambda: n - 1 in responders[action].answered, 20.0, f'{action}: {n} samples answered')
+        result = ros.set(f'{action}/plant', 'torque_timeout', 0.05)
+        assert result.successful, result.reason
+    again = ros.call(Trigger, '/alone/plant/start', Trigger.Request())
+    assert not again.success and again.message == 'already running'
+
+    for action, proc in plants.items():
+        assert wait_exit(proc, 30.0) == 0, proc.output()[-3000:]
+    for action in ('hold', 'zero'):
+        status = plant_status(plants[action].output())
+        assert status['cycles'] == K and status['done'] is True
+        assert status['timeouts'] == K - n, status
+        X, u = truth_of(truth[action], values)
+        fallback = answers[-1] if action == 'hold' else 0.0
+        applied = answers + [fallback] * (K - n)
+        assert list(u[:K]) == applied
+        check_states(X, values, applied, action)
+        # Logged once for the burst, not once per sample.
+        assert fault_warnings(plants[action].output(), 'no torque for t = 0.100 s') == 1
+        assert fault_warnings(plants[action].output(), 'no torque for') == 1
+    status = plant_status(plants['alone'].output())
+    K_alone = num_samples(alone)
+    assert status['cycles'] == K_alone and status['timeouts'] == K_alone and status['done'] is True
+    X, u = truth_of(truth['alone'], alone)
+    assert np.all(u == 0.0)
+    check_states(X, alone, [0.0] * K_alone, 'alone')
+    assert status['wall_time'] >= K_alone * 0.05      # it did wait the timeout for each sample
+    # The final /diagnostics of the lone plant: done, WARN, the same counters as its log line.
+    ros.wait_for(lambda: any(_final_diag(d, K_alone) for d in diag.msgs), 10.0, 'final diagnostics')
+    final = next(_final_diag(d, K_alone) for d in diag.snapshot() if _final_diag(d, K_alone))
+    assert final.level == final.WARN
+    values_kv = {kv.key: kv.value for kv in final.values}
+    assert values_kv['timeouts'] == str(K_alone) and values_kv['done'] == 'True'
+    print(f'\ntimeouts: hold/zero {K - n} of {K}, alone {K_alone} of {K_alone} in {status["wall_time"]:.2f} s')
+
+
+def _final_diag(msg, cycles: int):
+    for s in msg.status:
+        kv = {x.key: x.value for x in s.values}
+        if s.name == 'flexsat plant' and s.message == 'done' and kv.get('cycles') == str(cycles):
+            return s
+    return None
+
+
+# --- (b) non-finite torques, (c) saturation -------------------------------------------------------------
+def test_nonfinite_torque_rejected_never_integrated(procs, ros, tmp_path):
+    """We answer with u_k = 2 + 0.1 k but NaN at k = 5 and +-inf at k = 8, 9: those are rejected and
+    counted, the plant applies its timeout_action torque (hold: the last applied) at once, and goes on."""
+    values = dict(A1, duration=0.2, timeout_action='hold', torque_timeout=20.0)
+    K, T, ns = num_samples(values), period_ns(values['rate_hz']), '/nan'
+    bad = {5: math.nan, 8: math.inf, 9: -math.inf}
+    command = [bad.get(k, 2.0 + 0.1 * k) for k in range(K)]
+    truth = ros.subscribe(JointState, topic(m.TRUTH, ns))
+    Responder(ros, T, lambda k: command[k], ns=ns)
+    plant = procs.start_node('plant', node_args(write_params(tmp_path / 'p.yaml', values), ns=ns))
+    assert wait_exit(plant, 30.0) == 0, plant.output()[-3000:]
+    status = plant_status(plant.output())
+    assert status['rejected_nonfinite'] == 3 and status['timeouts'] == 0 and status['cycles'] == K, status
+    applied, last = [], 0.0
+    for u in command:
+        last = u if math.isfinite(u) else last
+        applied.append(last)
+    X, u = truth_of(truth, values)
+    assert list(u[:K]) == applied
+    check_states(X, values, applied, 'nonfinite')
+    out = plant.output()
+    assert fault_warnings(out, 'non-finite torque nan rejected') == 1
+    assert 'nonfinite: burst of 2 ended' in out            # the inf, -inf pair
+
+
+def test_torque_above_actuator_limit_is_clamped_and_counted(procs, ros, tmp_path):
+    values = dict(A1, duration=0.3, actuator_torque_limit=2.0, torque_timeout=20.0)
+    K, T, ns = num_samples(values), period_ns(values['rate_hz']), '/clamp'
+    command = [3.5 * math.sin(0.9 * k + 0.4) for k in range(K)]
+    applied = [max(-2.0, min(2.0, u)) for u in command]
+    n_clamped = sum(abs(u) > 2.0 for u in command)
+    assert 0 < n_clamped < K
+    truth = ros.subscribe(JointState, topic(m.TRUTH, ns))
+    diag = ros.subscribe(DiagnosticArray, m.DIAGNOSTICS)
+    Responder(ros, T, lambda k: command[k], ns=ns)
+    plant = procs.start_node('plant', node_args(write_params(tmp_path / 'p.yaml', values), ns=ns))
+    assert wait_exit(plant, 30.0) == 0, plant.output()[-3000:]
+    status = plant_status(plant.output())
+    assert status['clamped'] == n_clamped and status['cycles'] == K and status['timeouts'] == 0, status
+    X, u = truth_of(truth, values)
+    assert list(u[:K]) == applied
+    check_states(X, values, applied, 'clamp')
+    ros.wait_for(lambda: any(_final_diag(d, K) for d in diag.msgs), 10.0, 'final diagnostics')
+    final = next(_final_diag(d, K) for d in diag.snapshot() if _final_diag(d, K))
+    assert {kv.key: kv.value for kv in final.values}['clamped'] == str(n_clamped)
+    print(f'\nclamped {n_clamped} of {K} torques')
+
+
+# --- (d) a controller killed and restarted ----------------------------------------------------------------
+def test_controller_sigkill_and_restart(procs, ros, tmp_path):
+    values = dict(A1, duration=8.0, torque_timeout=0.2)
+    K, T, ns = num_samples(values), period_ns(values['rate_hz']), '/kill'
+    loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
+    plant = loop.start_plant(values, 'plant')
+    kill_at = 150
+    ros.wait_for(lambda: any(m.to_ns(x.header.stamp) >= kill_at * T for x in loop.torque.msgs), 30.0,
+                 f'torque {kill_at}')
+    loop.controller.kill()
+    assert loop.controller.returncode == -9
+    last_before = max(loop.torque.by_stamp())
+    assert plant.running, 'the run ended before the controller was killed'
+    t_kill = time.monotonic()
+    controller2 = procs.start_node('controller', node_args(loop.params_file, ns=ns), name='controller-2')
+    # It answers again: a torque for a later sample than any before the kill.
+    ros.wait_for(lambda: max(loop.torque.by_stamp()) > last_before + 5 * T, 30.0, 'torques after restart')
+    gap = time.monotonic() - t_kill
+    assert wait_exit(plant, 60.0) == 0, plant.output()[-3000:]
+    status = plant_status(plant.output())
+    assert status['cycles'] == K and status['done'] is True, status
+    assert status['timeouts'] > 0, status
+    torques = loop.torque.by_stamp()
+    after = [t for t in torques if t > last_before]
+    # Every sample after the outage was answered by the new controller (none timed out but the gap).
+    assert max(torques) == (K - 1) * T
+    assert len(after) + status['timeouts'] >= K - last_before // T - 1
+    assert status['timeouts'] < K - kill_at, 'the loop never resumed'
+    X, u = truth_of(loop.truth, values)
+    assert np.all(np.isfinite(X))
+    assert controller2.running and 'adaptive law ready' in controller2.output()
+    print(f'\ncontroller SIGKILLed after sample {last_before // T}, answering again after {gap:.2f} s: '
+          f'{status["timeouts"]} timeouts, {len(after)} torques from the new controller, all {K} cycles')
+
+
+# --- (e) a plant restarted ----------------------------------------------------------------------------------
+def test_plant_restart_resets_controller_and_reference(procs, ros, tmp_path):
+    """Two plant runs against the same controller and reference: the second starts at t = 0, so both
+    detect time going back (estimates reset, maneuver restarted), and it matches simulate() too."""
+    ns = '/restart'
+    first = dict(A1, duration=1.0, torque_timeout=20.0)
+    second = dict(first, duration=1.5)
+    loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', first), ns)
+    dev1 = compare_with_simulate(loop.fly(first, 'plant-1'), first, label='first run')
+    assert 'plant restarted' not in loop.controller.output()
+    loop.clear()
+    dev2 = compare_with_simulate(loop.fly(second, 'plant-2'), second, label='second run')
+    assert loop.controller.wait_for_output('sample time went back', 5.0)
+    assert loop.controller.output().count('plant restarted, estimates reset') == 1
+    assert loop.reference.wait_for_output('clock went back to 0.000 s: maneuver restarted', 5.0)
+    assert loop.reference.output().count('maneuver restarted') == 1
+    # The second run's first controller state is the initial estimate again.
+    st = loop.state.by_stamp()[0]
+    assert dict(zip(st.name, st.position))['ky_hat'] == A1['ky_hat_initial']
+    assert max(dev1.values()) <= 1e-9 and max(dev2.values()) <= 1e-9
+
+
+# --- (f) realtime ---------------------------------------------------------------------------------------------
+def test_realtime_mode(procs, ros, tmp_path):
+    values = dict(A1, duration=3.0, clock_mode='realtime', rate_hz=100.0)
+    K, T, ns = num_samples(values), period_ns(values['rate_hz']), '/rt'
+    loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
+    run = loop.fly(values, 'plant', timeout=40.0, all_torques=False)
+    status = run['status']
+    assert status['cycles'] == K and status['done'] is True, status
+    for key in ('torque_age_p50_us', 'torque_age_p99_us', 'torque_age_max_us', 'missed_deadlines'):
+        assert key in status, (key, status)
+    # Realtime: a wall timer at 100 Hz, so the run takes about its duration.
+    assert 0.7 <= status['real_time_factor'] <= 1.05, status
+    assert 0 < status['torque_age_p50_us'] <= status['torque_age_p99_us'] <= status['torque_age_max_us']
+    assert status['torque_age_p50_us'] < 1e6 / values['rate_hz'], 'median torque later than a period'
+    assert status['missed_deadlines'] < K / 2, status
+    assert status['timeouts'] == 0 and status['rejected_nonfinite'] == 0
+    X, u = truth_of(run['truth'], values)
+    assert np.all(np.isfinite(X))
+    ref = simulate(values)
+    psi_dev = float(np.max(np.abs(X[:, 0] - ref.X[:, 0])))
+    print(f'\nrealtime: {K} cycles in {status["wall_time"]:.2f} s, torque age p50 '
+          f'{status["torque_age_p50_us"]:.0f} us, p99 {status["torque_age_p99_us"]:.0f} us, max '
+          f'{status["torque_age_max_us"]:.0f} us, missed deadlines {status["missed_deadlines"]}; '
+          f'max |psi - psi_lockstep| {psi_dev:.2e} rad (max |psi| {np.max(np.abs(ref.X[:, 0])):.2e})')
+    # Close to the lockstep loop (the torque lands a fraction of a period late).
+    assert psi_dev <= 0.2 * np.max(np.abs(ref.X[:, 0]))

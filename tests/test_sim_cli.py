@@ -1,0 +1,178 @@
+"""The offline closed loop (case A1 of the paper) and the `flexsat sim` command line."""
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flexsat_ros import params, report
+from flexsat_ros.model.loop import num_samples, period_ns, simulate
+
+REPO = Path(__file__).resolve().parents[1]
+JSON_KEYS = ('max_abs_torque', 'max_abs_tip_deflection', 'max_abs_tracking_error', 'max_abs_pitch_error',
+             'final_pitch', 'final_tip_deflection', 'ky_hat_final', 'U_hat_final')
+
+
+def run_a1(**changes):
+    values = params.defaults()
+    values.update(changes)
+    result = simulate(values)
+    return result, report.metrics(report.from_loop(result))
+
+
+@pytest.fixture(scope='module')
+def a1():
+    return run_a1()
+
+
+# --- A1, offline --------------------------------------------------------------------------------------------------
+def test_a1_matches_the_paper(a1):
+    r, m = a1
+    assert m['max_abs_torque'] == pytest.approx(21.63, rel=0.02)
+    assert m['max_abs_tip_deflection'] == pytest.approx(1.54, rel=0.10)
+    assert abs(math.degrees(m['final_pitch'] - 1.0)) < 0.01
+    assert abs(m['final_tip_deflection']) < 0.01
+    # the paper's "tracking error" 1.25e-4 deg reads as psi - v2 with lam = 100 (model.md)
+    assert m['max_abs_pitch_error_deg'] == pytest.approx(1.25e-4, rel=0.05)
+    assert m['samples'] == 20000 and r.t[-1] == pytest.approx(200.0)
+    # estimates settle to constants (ky_hat barely moves from -1e5: e stays tiny); U_hat moves by under
+    # 10 % of its peak over the last 50 s (seen: 2 % and 4 %; its torque share U_hat . v is ~0.03 N m)
+    assert m['ky_hat_final'] == pytest.approx(-1e5, rel=1e-8)
+    late = r.t[:-1] >= 150.0
+    assert np.all(np.ptp(r.U_hat[late], axis=0) <= 0.1 * np.abs(r.U_hat).max(axis=0))
+    assert abs(np.dot(m['U_hat_final'], r.v[-1])) < 0.1
+
+
+def test_a1_pitch_settles_in_about_100_s(a1):
+    r, _ = a1
+    outside = np.nonzero(np.abs(r.X[:, 0] - 1.0) > 0.01)[0]
+    assert 80.0 < r.t[outside[-1] + 1] < 110.0          # within 1 % of the target from then on
+
+
+def test_a1_sample_rate_converged(a1):
+    _, m100 = a1
+    _, m200 = run_a1(rate_hz=200.0)
+    for key in ('max_abs_torque', 'max_abs_tip_deflection', 'max_abs_pitch_error', 'final_pitch'):
+        assert m200[key] == pytest.approx(m100[key], rel=0.005), key
+    assert m200['samples'] == 40000
+
+
+@pytest.mark.parametrize('N', [1, 5, 20])
+def test_same_controller_any_number_of_modes(N):
+    """The law sees psi and psi_dot only; unchanged, it converges for N = 1, 5 and 20."""
+    r, m = run_a1(num_modes=N)
+    assert r.X.shape[1] == 2 * N + 3
+    assert abs(math.degrees(m['final_pitch'] - 1.0)) < 0.01
+    assert m['max_abs_torque'] == pytest.approx(21.63, rel=0.02)
+    tip = np.abs(r.tip)
+    assert tip[r.t >= 180.0].max() < 0.03 * tip.max()             # the vibration has died out
+    assert tip[r.t >= 180.0].max() < tip[(r.t >= 100.0) & (r.t < 120.0)].max()
+
+
+def test_time_grid_is_integer_ns():
+    assert period_ns(100.0) == 10_000_000
+    assert period_ns(3.0) == 333_333_333
+    v = params.defaults()
+    assert num_samples(v) == 20000
+    v.update(rate_hz=3.0, duration=1.0)
+    assert num_samples(v) == 4          # t_3 = 0.999999999 s < 1 s, so one more sample
+
+
+# --- the command line ---------------------------------------------------------------------------------------------
+def flexsat(*args, cwd=None):
+    env = dict(os.environ)
+    env['PYTHONPATH'] = str(REPO) + os.pathsep + env.get('PYTHONPATH', '')
+    return subprocess.run([sys.executable, '-m', 'flexsat_ros.cli', 'sim', *args], capture_output=True,
+                          text=True, env=env, cwd=cwd or REPO, timeout=120)
+
+
+def test_cli_json_and_plot(tmp_path):
+    png = tmp_path / 'a1.png'
+    proc = flexsat('--params-file', str(REPO / 'config' / 'A1.yaml'), '-p', 'duration:=20.0', '--json',
+                   '--plot', str(png))
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    for key in JSON_KEYS:
+        assert key in out, key
+    assert out['case'] == 'A1'
+    assert len(out['U_hat_final']) == 3
+    assert all(math.isfinite(out[k]) for k in JSON_KEYS if k != 'U_hat_final')
+    # the same numbers as the library gives
+    _, m = run_a1(duration=20.0)
+    for key in JSON_KEYS:
+        assert out[key] == pytest.approx(m[key], rel=1e-12), key
+    data = png.read_bytes()
+    assert data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) > 10_000
+
+
+def test_cli_text_summary():
+    proc = flexsat('-p', 'duration:=5.0', '-p', 'num_modes:=2')
+    assert proc.returncode == 0, proc.stderr
+    assert 'N = 2' in proc.stdout and 'max |u|' in proc.stdout
+
+
+def _bad_file(tmp_path, name, text):
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+BAD = [
+    (['-p', 'no_such_parameter:=1'], 'no_such_parameter', 'unknown'),
+    (['-p', 'num_modes:=five'], 'num_modes', 'integer in [1, 100]'),
+    (['-p', 'num_modes:=2.5'], 'num_modes', 'integer in [1, 100]'),
+    (['-p', 'lam:=true'], 'lam', '(0, inf)'),
+    (['-p', 'num_modes:=0'], 'num_modes', 'integer in [1, 100]'),
+    (['-p', 'hub_inertia:=-1.0'], 'hub_inertia', '(0, inf)'),
+    (['-p', 'hub_inertia:=0'], 'hub_inertia', '(0, inf)'),
+    (['-p', 'damping_coefficient:=-5'], 'damping_coefficient', '[0, inf)'),
+    (['-p', 'lam:=.nan'], 'lam', '(0, inf)'),
+    (['-p', 'ky_hat_initial:=-.inf'], 'ky_hat_initial', 'finite'),
+    (['-p', 'Gamma:=[0.1, .nan, 0.2]'], 'Gamma', '3 numbers'),
+    (['-p', 'Gamma:=[0.1, 0.2]'], 'Gamma', '3 numbers'),
+    (['-p', 'rate_convention:=sideways'], 'rate_convention', 'divide, multiply, mixed'),
+    (['-p', 'rate_hz:=0'], 'rate_hz', '(0, 10000]'),
+    (['-p', 'lam'], 'lam', 'name:=value'),
+]
+
+
+@pytest.mark.parametrize('args,name,accepted', BAD)
+def test_cli_bad_parameter_is_one_line_exit_2(args, name, accepted):
+    proc = flexsat(*args)
+    assert proc.returncode == 2
+    assert proc.stdout == ''
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert 'Traceback' not in proc.stderr
+    assert name in lines[0] and accepted in lines[0], lines[0]
+
+
+def test_cli_bad_params_files(tmp_path):
+    cases = [
+        (str(tmp_path / 'missing.yaml'), 'missing.yaml'),
+        (_bad_file(tmp_path, 'notyaml.yaml', 'plant: [unclosed\n  - : :'), 'not YAML'),
+        (_bad_file(tmp_path, 'list.yaml', '- 1\n- 2\n'), 'mapping'),
+        (_bad_file(tmp_path, 'noros.yaml', 'plant:\n  num_modes: 5\n'), 'ros__parameters'),
+        (_bad_file(tmp_path, 'value.yaml', 'plant:\n  ros__parameters:\n    num_modes: -3\n'),
+         'num_modes: -3 is out of range; accepted: integer in [1, 100]'),
+        (_bad_file(tmp_path, 'node.yaml', 'controller:\n  ros__parameters:\n    num_modes: 3\n'),
+         'num_modes: belongs to node plant'),
+        (_bad_file(tmp_path, 'unknown.yaml', '/**:\n  ros__parameters:\n    lamda: 3.0\n'), 'lamda'),
+    ]
+    for path, needle in cases:
+        proc = flexsat('--params-file', path)
+        assert proc.returncode == 2, (path, proc.stderr)
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and 'Traceback' not in proc.stderr, proc.stderr
+        assert needle in lines[0], (needle, lines[0])
+
+
+def test_cli_wildcard_params_file_is_accepted(tmp_path):
+    path = _bad_file(tmp_path, 'ok.yaml', '/**:\n  ros__parameters:\n    duration: 2.0\n    num_modes: 1\n')
+    proc = flexsat('--params-file', path, '--json')
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)['case'] == 'ok'
