@@ -85,8 +85,8 @@ def measure_round_trip(n: int = 2000, *, mode: str = DEFAULT_MODE, warmup: int =
               + (['--raw'] if raw else []))
     try:
         with ProcessSet(env=env, stop_timeout=3.0) as procs:
-            ponger = procs.start([sys.executable, script, '--role', 'ponger', *common],
-                                 name='ponger')
+            ponger = procs.start([sys.executable, script, '--role', 'ponger', *common,
+                                  '--subscribers', '2' if recorder else '1'], name='ponger')
             peers = [ponger]
             if recorder:
                 peers.append(procs.start(
@@ -122,10 +122,15 @@ def measure_round_trip(n: int = 2000, *, mode: str = DEFAULT_MODE, warmup: int =
                           if ln.startswith('recorded ')]
                 got = json.loads(counts[-1].split(' ', 1)[1]) if counts else {}
                 result['recorded'] = got
-                # pongs: one per ping the ponger got (reliable), so compare with pings sent
-                result['recorder_lost'] = (
-                    2 * result['sent']['ping'] - got.get(PING, 0) - got.get(PONG, 0)
-                    + result['sent']['extra'] - got.get(EXTRA, 0)) if got else None
+                # Sequence numbers 0 .. total-1 on every topic (extra: only if --extra).
+                last = result['warmup'] + result['n'] - 1
+                topics = [PING, PONG] + ([EXTRA] if extra else [])
+                if got:
+                    result['recorder_lost'] = {
+                        'at_start': sum(got[t]['first'] or 0 for t in topics),
+                        'midway': sum(got[t]['gaps'] for t in topics),
+                        'at_end': sum(last - (got[t]['last'] if got[t]['last'] is not None
+                                              else -1) for t in topics)}
             return result
     finally:
         if lease is not None:
@@ -286,7 +291,13 @@ def role_ponger(args) -> int:
     out = WrenchStamped()
     out.header.frame_id = 'body'
 
+    matched = [False]
+
     def on_ping(msg):
+        if not matched[0]:  # answer only once every pong reader (pinger, recorder) is matched
+            if pub.get_subscription_count() < args.subscribers:
+                return
+            matched[0] = True
         if raw:
             msg = deserialize_message(msg, JointState)
         out.header.stamp = msg.header.stamp
@@ -309,11 +320,11 @@ def role_recorder(args) -> int:
     from sensor_msgs.msg import JointState
     rclpy, node = _make_node('recorder', args, sim_time=args.sim_time)
     qos = _loop_qos(args)
-    counts = {PING: 0, PONG: 0, EXTRA: 0}
+    seen = {PING: set(), PONG: set(), EXTRA: set()}
 
     def counter(topic):
-        def cb(data):
-            counts[topic] += 1
+        def cb(data):  # CDR: 4-byte encapsulation, then header.stamp.sec (our sequence number)
+            seen[topic].add(int.from_bytes(data[4:8], 'little', signed=True))
         return cb
 
     node.create_subscription(JointState, PING, counter(PING), qos, raw=True)
@@ -323,7 +334,11 @@ def role_recorder(args) -> int:
     executor = _make_executor(args, node)
     print('recorder ready', flush=True)
     _serve_forever(args, node, executor)
-    print('recorded', json.dumps(counts), flush=True)
+    print('recorded', json.dumps({
+        topic: {'count': len(seqs), 'first': min(seqs, default=None),
+                'last': max(seqs, default=None),
+                'gaps': (max(seqs) - min(seqs) + 1 - len(seqs)) if seqs else 0}
+        for topic, seqs in seen.items()}), flush=True)
     rclpy.try_shutdown()
     return 0
 
@@ -514,7 +529,9 @@ def _print_human(r: dict) -> None:
         line += f"  extra publish {r['extra_publish_us']['median']:5.1f} us"
     line += '  | cpu/step ' + ' '.join(f'{k} {v:.0f}' for k, v in cpu.items())
     if r.get('recorder_lost') is not None:
-        line += f"  | recorder lost {r['recorder_lost']}"
+        lost = r['recorder_lost']
+        line += (f"  | recorder lost {lost['at_start']} at start, {lost['midway']} midway,"
+                 f" {lost['at_end']} at end")
     line += '  | idle cpu% ' + ' '.join(f'{k} {v:.0f}' for k, v in r['idle_cpu_pct'].items())
     print(line, flush=True)
 

@@ -196,14 +196,15 @@ def main(argv=None) -> int:
             raise SystemExit(f'case {case} diverged')
         results[case] = m
     sw = sweep(lams, duration)
-    extra = {
-        'A2 mixed, λ = 100, 200 Hz': run(case_values('A2', lam=100.0, rate_convention='mixed', rate_hz=200.0,
-                                                        **({'duration': duration} if duration else {}))),
-        'A2 mixed, λ = 100, N = 20': run(case_values('A2', lam=100.0, rate_convention='mixed', num_modes=20,
-                                                        **({'duration': duration} if duration else {}))),
-        'A2 divide, λ = 100, 200 Hz': run(case_values('A2', rate_hz=200.0,
-                                                         **({'duration': duration} if duration else {}))),
-    }
+    short = {'duration': duration} if duration else {}
+    extra = {}
+    for conv in ('divide', 'mixed'):
+        for hz in (100.0, 200.0, 1000.0):
+            extra[f'A2 {conv}, λ = 100, {hz:g} Hz'] = run(case_values('A2', lam=100.0, rate_convention=conv,
+                                                                      rate_hz=hz, **short))
+    a1_fast = run(case_values('A1', rate_hz=1000.0, **short))
+    extra['A2 mixed, λ = 100, 100 Hz, N = 20'] = run(case_values('A2', lam=100.0, rate_convention='mixed',
+                                                                  num_modes=20, **short))
     ranked = sorted(((log_distance(m), conv, lam) for (conv, lam), m in sw.items() if m is not None))
     best_d, best_conv, best_lam = ranked[0]
     bm = sw[best_conv, best_lam]
@@ -212,6 +213,11 @@ def main(argv=None) -> int:
     nt = sw[near_torque[1], near_torque[2]]
 
     a1 = results['A1']
+
+    def drop(conv):
+        lo, hi = extra[f'A2 {conv}, λ = 100, 100 Hz'], extra[f'A2 {conv}, λ = 100, 1000 Hz']
+        return 100 * (1 - hi['max_abs_torque'] / lo['max_abs_torque']) if lo and hi else math.nan
+
     lines = [
         '# Reproduction of Maganti & Singh (2007), cases A1–A4',
         '',
@@ -274,7 +280,12 @@ def main(argv=None) -> int:
         f'error ({nt["max_abs_pitch_error_deg"]:.3g} deg) and tip ({nt["max_abs_tip_deflection"]:.2f} m) by far. '
         'We report this rather than tune the gains until one number matches.',
         '',
-        'The A2 numbers are not a sampling or truncation effect:',
+        'The gap is not a sampling or truncation effect. A2\'s adaptation transient does depend on the '
+        'sample period to first order (the law integrates the estimates with e held over each period, as a '
+        f'sampled controller does): from 100 Hz to 1000 Hz its peak torque falls by {drop("divide"):.0f} % '
+        f'(divide) and {drop("mixed"):.0f} % (mixed), while tip and tracking error move by about 1 %; '
+        'N = 20 changes nothing. A1, whose e stays tiny, moves by '
+        f'{100 * abs(a1_fast["max_abs_torque"] / a1["max_abs_torque"] - 1):.1g} % (peak torque at 1000 Hz).',
         '',
         '| run | max \\|u\\| [N m] | max \\|δ\\| [m] | max \\|ψ − v2\\| [deg] |',
         '|---|---|---|---|',

@@ -16,6 +16,8 @@ import json
 import os
 import sys
 
+import numpy as np
+
 from . import params
 
 NODE_COMMANDS = {
@@ -51,7 +53,8 @@ def _cmd_sim(a) -> int:
 
     values = params.resolve(a.params_file, a.assignments)
     try:
-        result = simulate(values)
+        with np.errstate(over='ignore', invalid='ignore'):   # divergence is reported below, once
+            result = simulate(values)
     except NonFiniteError as exc:
         raise UsageError(f'simulation stopped: {exc}') from None
     tr = report.from_loop(result)

@@ -217,7 +217,10 @@ def load_params_file(path: str) -> dict[str, Any]:
     except OSError as exc:
         raise ParameterError(f'params file {path}: {exc.strerror}') from None
     except yaml.YAMLError as exc:
-        raise ParameterError(f'params file {path}: not YAML ({exc})') from None
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' at line {mark.line + 1}' if mark is not None else ''
+        why = getattr(exc, 'problem', None) or ' '.join(str(exc).split())
+        raise ParameterError(f'params file {path}: not YAML{where} ({why})') from None
     if not isinstance(doc, dict):
         raise ParameterError(f'params file {path}: expected a mapping of node names')
     out: dict[str, Any] = {}

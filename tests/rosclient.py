@@ -437,6 +437,7 @@ class Responder:
         from sensor_msgs.msg import JointState
         self.ros, self.T, self.torque = ros, period_ns, torque
         self.pub = ros.node.create_publisher(WrenchStamped, topic(m.TORQUE, ns), m.LOOP_QOS)
+        self.seen: list[int] = []        # samples received (resends included)
         self.answered: list[int] = []
         self._msg = WrenchStamped()
         self.sub = ros.node.create_subscription(JointState, topic(m.MEASUREMENT, ns), self._on_meas,
@@ -446,6 +447,9 @@ class Responder:
         t = m.to_ns(meas.header.stamp)
         k, rem = divmod(t, self.T)
         assert rem == 0, t
+        with self.ros._cond:
+            self.seen.append(k)
+            self.ros._cond.notify_all()
         u = self.torque(k)
         if u is None:
             return

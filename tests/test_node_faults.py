@@ -50,7 +50,12 @@ def truth_of(inbox, values: dict):
 def check_states(X, values, applied, what):
     want = expected_states(values, applied)
     assert np.all(np.isfinite(X)), f'{what}: non-finite state'
-    dev = max(rel_dev(X[:, i], want[:, i]) for i in range(X.shape[1]) if np.any(want[:, i]))
+    dev = 0.0
+    for i in range(X.shape[1]):
+        if np.any(want[:, i]):
+            dev = max(dev, rel_dev(X[:, i], want[:, i]))
+        else:
+            assert np.all(X[:, i] == 0.0), f'{what}: state {i} should stay 0'
     assert dev <= 1e-12, f'{what}: states differ from PlantModel with the expected torques by {dev:.2e}'
     return dev
 
@@ -86,7 +91,8 @@ def test_timeouts_hold_and_zero_and_no_controller(procs, ros, tmp_path):
     resp = ros.call(Trigger, '/alone/plant/start', Trigger.Request())
     assert resp.success and resp.message == 'started', resp.message
     for action in ('hold', 'zero'):
-        ros.wait_for(lambda: n - 1 in responders[action].answered, 20.0, f'{action}: {n} samples answered')
+        # Sample n is out (so torque n - 1 has arrived) before the timeout gets short.
+        ros.wait_for(lambda: n in responders[action].seen, 20.0, f'{action}: sample {n} sent')
         result = ros.set(f'{action}/plant', 'torque_timeout', 0.05)
         assert result.successful, result.reason
     again = ros.call(Trigger, '/alone/plant/start', Trigger.Request())
@@ -181,7 +187,7 @@ def test_torque_above_actuator_limit_is_clamped_and_counted(procs, ros, tmp_path
 
 # --- (d) a controller killed and restarted ----------------------------------------------------------------
 def test_controller_sigkill_and_restart(procs, ros, tmp_path):
-    values = dict(A1, duration=8.0, torque_timeout=0.2)
+    values = dict(A1, duration=6.0, torque_timeout=0.2)
     K, T, ns = num_samples(values), period_ns(values['rate_hz']), '/kill'
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
     plant = loop.start_plant(values, 'plant')
@@ -238,7 +244,12 @@ def test_plant_restart_resets_controller_and_reference(procs, ros, tmp_path):
 
 # --- (f) realtime ---------------------------------------------------------------------------------------------
 def test_realtime_mode(procs, ros, tmp_path):
-    values = dict(A1, duration=3.0, clock_mode='realtime', rate_hz=100.0)
+    """clock_mode realtime at 100 Hz for 3 s: the plant runs on its wall timer, counts missed deadlines
+    and reports torque ages. Case A2 (ky_hat(0) = 0): with A1's ky_hat(0) = -1e5 a torque landing 3 ms
+    (3 of 10 hold bins) late already destabilizes the sampled loop, so only A2 stays near lockstep
+    whatever the machine's load."""
+    values = dict(params.resolve(str(CONFIG / 'A2.yaml')), duration=3.0, clock_mode='realtime',
+                  rate_hz=100.0)
     K, T, ns = num_samples(values), period_ns(values['rate_hz']), '/rt'
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
     run = loop.fly(values, 'plant', timeout=40.0, all_torques=False)
@@ -261,4 +272,4 @@ def test_realtime_mode(procs, ros, tmp_path):
           f'{status["torque_age_max_us"]:.0f} us, missed deadlines {status["missed_deadlines"]}; '
           f'max |psi - psi_lockstep| {psi_dev:.2e} rad (max |psi| {np.max(np.abs(ref.X[:, 0])):.2e})')
     # Close to the lockstep loop (the torque lands a fraction of a period late).
-    assert psi_dev <= 0.2 * np.max(np.abs(ref.X[:, 0]))
+    assert psi_dev <= 0.05 * np.max(np.abs(ref.X[:, 0]))

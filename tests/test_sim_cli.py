@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from flexsat_ros import params, report
+from flexsat_ros.model.integrate import NonFiniteError
 from flexsat_ros.model.loop import num_samples, period_ns, simulate
 
 REPO = Path(__file__).resolve().parents[1]
@@ -71,6 +72,16 @@ def test_same_controller_any_number_of_modes(N):
     tip = np.abs(r.tip)
     assert tip[r.t >= 180.0].max() < 0.03 * tip.max()             # the vibration has died out
     assert tip[r.t >= 180.0].max() < tip[(r.t >= 100.0) & (r.t < 120.0)].max()
+
+
+@pytest.mark.filterwarnings('ignore::RuntimeWarning')
+def test_sample_rate_stability_limit():
+    """The sampled output loop has z = 1 + T ky_hat HB with ky_hat HB ~ -99.5 1/s: fine at 60 Hz, unstable
+    below about 50 Hz. A loop with an extra sample of delay, or a continuous-time plant, would not show this."""
+    _, m = run_a1(rate_hz=60.0)
+    assert m['max_abs_torque'] == pytest.approx(21.63, rel=0.02)
+    with pytest.raises(NonFiniteError):
+        run_a1(rate_hz=45.0, duration=30.0)
 
 
 def test_time_grid_is_integer_ns():
@@ -151,6 +162,15 @@ def test_cli_bad_parameter_is_one_line_exit_2(args, name, accepted):
     assert name in lines[0] and accepted in lines[0], lines[0]
 
 
+def test_cli_divergence_is_one_line_exit_2():
+    proc = flexsat('-p', 'rate_hz:=45', '-p', 'duration:=30')
+    assert proc.returncode == 2
+    assert 'Traceback' not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert 'diverged' in lines[-1]
+    assert len(lines) == 1, proc.stderr
+
+
 def test_cli_bad_params_files(tmp_path):
     cases = [
         (str(tmp_path / 'missing.yaml'), 'missing.yaml'),
@@ -176,3 +196,17 @@ def test_cli_wildcard_params_file_is_accepted(tmp_path):
     proc = flexsat('--params-file', path, '--json')
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)['case'] == 'ok'
+
+
+def test_reproduce_script_smoke(tmp_path):
+    """docs/reproduce.py end to end on 5 s runs (the full run regenerates docs/reproduction.md)."""
+    env = dict(os.environ)
+    env['PYTHONPATH'] = str(REPO) + os.pathsep + env.get('PYTHONPATH', '')
+    proc = subprocess.run([sys.executable, str(REPO / 'docs' / 'reproduce.py'), '--smoke', '--out-dir',
+                           str(tmp_path)], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    text = (tmp_path / 'reproduction.md').read_text()
+    assert 'SMOKE RUN' in text
+    for case in ('| A1 |', '| A2 |', '| A3 |', '| A4 |', '| divide |', '| multiply |', '| mixed |'):
+        assert case in text
+    assert (tmp_path / 'sweep_A2.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'

@@ -101,6 +101,26 @@ def test_mass_integrals_adaptive_quadrature():
             assert Mpp[a - 1, b - 1] == pytest.approx(ref, rel=1e-11)
 
 
+def test_clamped_modes_converge_to_euler_bernoulli_cantilever():
+    """The generalized eigenvalues of (Kpp, Mpp) are the hub-clamped appendage: as N grows they approach
+    (beta_n Lb)^2 sqrt(EI / (rho Lb^4)) with cos(beta L) cosh(beta L) = -1 (Rayleigh-Ritz: from above)."""
+    import scipy.optimize
+    sp = NOMINAL
+    roots = [scipy.optimize.brentq(lambda b: math.cos(b) * math.cosh(b) + 1, lo, lo + 3)
+             for lo in (1.0, 4.0, 7.0)]
+    exact = np.array(roots) ** 2 * math.sqrt(sp.EI / (sp.rho * sp.Lb ** 4))
+    assert exact[0] == pytest.approx(0.33833, rel=1e-4)
+    prev = None
+    for N, rel in ((5, 2e-2), (20, 1e-4), (50, 1e-5)):
+        Mpp, _, Kpp, _ = modal_integrals(sp.with_(num_modes=N))
+        w = np.sqrt(scipy.linalg.eigh(Kpp, Mpp, eigvals_only=True)[:3])
+        np.testing.assert_allclose(w, exact, rtol=rel)
+        assert np.all(w >= exact * (1 - 1e-9))
+        if prev is not None:
+            assert np.all(w <= prev * (1 + 1e-9))
+        prev = w
+
+
 def test_tip_shape_formula():
     i = np.arange(1, 31, dtype=float)
     formula = 1.0 - (-1.0) ** i + 0.5 * (-1.0) ** (i + 1) * (i * math.pi) ** 2

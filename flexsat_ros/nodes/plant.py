@@ -29,7 +29,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from .. import messages as m
-from ..model.integrate import PlantIntegrator
+from ..model.integrate import NonFiniteError, PlantIntegrator
 from ..model.loop import PlantModel, num_samples
 from . import parameters
 from .faults import BurstLog
@@ -65,6 +65,7 @@ class PlantNode(Node):
         self.u_applied = 0.0
         self.started = False
         self.done = False
+        self.failed = None
         self._wall0 = None
         self.mode = values['clock_mode']
         if self.mode == 'realtime':
@@ -193,7 +194,11 @@ class PlantNode(Node):
         """Lockstep: apply u over [t_k, t_(k+1)), then send the next sample (the critical path)."""
         X, t = self.model.X, self.model.t_ns
         self.u_applied = u
-        self.model.step(u)
+        try:
+            self.model.step(u)
+        except NonFiniteError as exc:
+            self._fail(exc)
+            return
         self.counts['cycles'] += 1
         if self.model.k < self.K:
             self._send_sample()
@@ -234,8 +239,12 @@ class PlantNode(Node):
                 u_bins[b] = u
         w = self.model.noise.next(self.model.disturbance_enabled)
         X = X0
-        for u in u_bins:
-            X = self.bins.advance(X, u, w)
+        try:
+            for u in u_bins:
+                X = self.bins.advance(X, u, w)
+        except NonFiniteError as exc:
+            self._fail(exc)
+            return
         self.model.X = X
         self.model.k += 1
         self._last_u = u_bins[-1]
@@ -259,6 +268,12 @@ class PlantNode(Node):
         s = self.status()
         self.get_logger().info('run complete: ' + ', '.join(f'{k}={v}' for k, v in s.items()))
 
+    def _fail(self, exc: Exception):
+        self.failed = f'plant stopped at t = {self.model.t_ns * 1e-9:.3f} s: {exc}'
+        self.get_logger().error(self.failed)
+        self.done = True
+        self._publish_diagnostics()
+
     def status(self) -> dict:
         wall = time.monotonic() - self._wall0 if self._wall0 else 0.0
         sim = self.model.t_ns * 1e-9
@@ -276,6 +291,8 @@ class PlantNode(Node):
                                   message='done' if self.done else ('running' if self.started else 'waiting'))
         if self.counts['timeouts'] or self.counts['missed_deadlines'] or self.counts['rejected_nonfinite']:
             status.level = DiagnosticStatus.WARN
+        if self.failed:
+            status.level, status.message = DiagnosticStatus.ERROR, self.failed
         status.values = [KeyValue(key=k, value=str(v)) for k, v in self.status().items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
@@ -294,8 +311,9 @@ def main(args=None):
     node = None
     try:
         node = PlantNode()
-        while rclpy.ok() and not node.done:
-            rclpy.spin_once(node, timeout_sec=0.5)
+        with np.errstate(over='ignore', invalid='ignore'):   # divergence is reported once, by _fail
+            while rclpy.ok() and not node.done:
+                rclpy.spin_once(node, timeout_sec=0.5)
         # Let the last messages leave before the participant goes.
         for pub in (node.pub_truth, node.pub_clock, node.pub_diag):
             pub.wait_for_all_acked(rclpy.duration.Duration(seconds=2.0))
@@ -308,7 +326,7 @@ def main(args=None):
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return 1 if node is not None and node.failed else 0
 
 
 if __name__ == '__main__':
