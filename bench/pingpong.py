@@ -21,6 +21,8 @@ Other benchmarks: ``from bench.pingpong import measure_round_trip``.
 Modes (how both nodes wait for and run callbacks):
   spin       SingleThreadedExecutor, spin()/spin_until_future_complete()   (default)
   spin_once  loop of SingleThreadedExecutor.spin_once(timeout_sec=0.1)
+  rclpy_spin_once  loop of rclpy.spin_once(node, timeout_sec=0.5) (global executor; adds and
+             removes the node on every call)
   events     rclpy.experimental.EventsExecutor
   multi      MultiThreadedExecutor (2 threads)
   raw        as spin, with raw=True subscriptions and rclpy.serialization by hand
@@ -52,7 +54,7 @@ from flexsat_ros.processes import ProcessSet, claim_domain_id, ros_env  # noqa: 
 PING = 'bench/ping'
 PONG = 'bench/pong'
 EXTRA = 'bench/extra'
-MODES = ('spin', 'spin_once', 'events', 'multi', 'raw', 'waitset', 'thread')
+MODES = ('spin', 'spin_once', 'rclpy_spin_once', 'events', 'multi', 'raw', 'waitset', 'thread')
 DEFAULT_MODE = 'spin'
 EXTRA_JOINTS = ('pitch', 'p1', 'p2', 'p3', 'p4', 'tip', 'disturbance', 'u')  # ~ truth topic
 
@@ -172,6 +174,11 @@ def _spin_until(executor_kind, node, executor, future, timeout, *, waitset=None)
         deadline = time.monotonic() + timeout
         while not future.done() and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)
+    elif executor_kind == 'rclpy_spin_once':
+        import rclpy
+        deadline = time.monotonic() + timeout
+        while not future.done() and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=min(0.5, max(0.0, deadline - time.monotonic())))
     elif executor_kind == 'thread':
         future_wait(future, timeout)
     else:
@@ -249,7 +256,7 @@ def _make_executor(args, node):
     elif args.mode == 'multi':
         from rclpy.executors import MultiThreadedExecutor
         executor = MultiThreadedExecutor(num_threads=2)
-    elif args.mode == 'waitset':
+    elif args.mode in ('waitset', 'rclpy_spin_once'):
         return None
     else:
         from rclpy.executors import SingleThreadedExecutor
@@ -266,6 +273,10 @@ def _serve_forever(args, node, executor):
         elif args.mode == 'spin_once':
             while True:
                 executor.spin_once(timeout_sec=0.1)
+        elif args.mode == 'rclpy_spin_once':
+            import rclpy
+            while True:
+                rclpy.spin_once(node, timeout_sec=0.5)
         elif args.mode == 'events':
             # rclpy 7.1's EventsExecutor busy-loops (~100% CPU) and dispatches nothing when
             # spun without a timeout (spin(), spin_once(), spin_until_future_complete(f));
@@ -522,7 +533,7 @@ def _print_human(r: dict) -> None:
     flags = ' '.join(f for f in ('raw', 'recorder', 'extra', 'sim_time')
                      if r.get(f) and not (f == 'raw' and r['mode'] == 'raw'))
     rt, cpu = r['rt_us'], r['cpu_us_per_step']
-    line = (f"{r['mode']:<9} {flags:<24} rt median {rt['median']:7.1f} us  p99 {rt['p99']:7.1f}"
+    line = (f"{r['mode']:<15} {flags:<24} rt median {rt['median']:7.1f} us  p99 {rt['p99']:7.1f}"
             f"  mean {rt['mean']:7.1f}  | period {r['period_us']:7.1f} us"
             f"  publish {r['publish_us']['median']:5.1f} us")
     if 'extra_publish_us' in r:

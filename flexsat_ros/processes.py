@@ -224,19 +224,6 @@ _live: set['ManagedProcess'] = set()   # started and not yet known to be fully s
 _live_lock = threading.RLock()
 
 
-def _proc_state(pid: int) -> bytes | None:
-    """State letter of ``pid`` from /proc (b'R', b'S', b'Z', ...); None if gone; b'?' if no
-    /proc."""
-    try:
-        with open(f'/proc/{pid}/stat', 'rb') as f:
-            stat = f.read()
-    except FileNotFoundError:
-        return None if os.path.isdir('/proc/self') else b'?'
-    except OSError:
-        return b'?'
-    return stat[stat.rfind(b')') + 2:][:1]
-
-
 def _group_alive(pgid: int) -> bool:
     """True while any non-zombie process is in process group ``pgid``."""
     try:
@@ -332,13 +319,29 @@ class ManagedProcess:
     def running(self) -> bool:
         return self._popen is not None and self._popen.poll() is None
 
+    def _leader_running(self) -> bool:
+        """The leader has not exited yet (exited = reaped, or reapable: a zombie whose threads
+        are all gone; a multi-threaded leader shows 'Z' before that)."""
+        if self._popen.poll() is not None:
+            return False
+        try:  # poll() also says None while another thread holds Popen's lock: ask the kernel
+            info = os.waitid(os.P_PID, self._popen.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT)
+        except ChildProcessError:   # reaped meanwhile by a concurrent poll()/wait()
+            return False
+        return info is None
+
     def _busy(self) -> bool:
         """Leader still running, or anything left in its process group."""
         if self._popen is None:
             return False
-        if self._popen.poll() is None and _proc_state(self._popen.pid) not in (b'Z', b'X', None):
-            return True  # (a zombie leader counts as exited even if poll() could not reap it)
-        return _group_alive(self._popen.pid)
+        return self._leader_running() or _group_alive(self._popen.pid)
+
+    def _reap(self, timeout: float) -> None:
+        if self._popen is not None and not self._leader_running():
+            try:
+                self._popen.wait(timeout)  # returns at once unless another thread holds the lock
+            except subprocess.TimeoutExpired:
+                pass
 
     def wait(self, timeout: float | None = None) -> int:
         """Wait for the leader to exit; raises ``subprocess.TimeoutExpired`` after ``timeout``."""
@@ -447,9 +450,10 @@ def stop_processes(procs: Iterable[ManagedProcess], timeout: float = DEFAULT_STO
             time.sleep(delay)
             delay = min(delay * 2, 0.05)
             busy = [p for p in busy if p._busy()]
+    for p in procs:
+        p._reap(_KILL_TIMEOUT)
     with _live_lock:
         for p in procs:
-            p.returncode  # reap
             if not p._busy():
                 _live.discard(p)
 

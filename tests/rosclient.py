@@ -7,16 +7,23 @@ the test thread waits on conditions with :meth:`RosClient.wait_for` (deadline, n
 Parameters go through the same rcl_interfaces services ``ros2 param`` uses: /<node>/list_parameters,
 get_parameters, set_parameters, describe_parameters, get_parameter_types.
 
+Also here: :class:`Loop` (reference + controller processes and our inboxes, then plant runs against them),
+:func:`compare_with_simulate` (a lockstep run against flexsat_ros.model.loop.simulate), and
+:class:`Responder` (the test playing the controller for a plant).
+
 The ``ros`` fixture (import it into a test module) gives a started client and closes it at teardown.
 """
 from __future__ import annotations
 
+import os
 import threading
 import time
 from typing import Any, Callable
 
+import numpy as np
 import pytest
 import rclpy
+import yaml
 from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
@@ -28,6 +35,9 @@ from rcl_interfaces.srv import (DescribeParameters, GetParameters, GetParameterT
                                 SetParameters)
 
 from flexsat_ros import messages as m
+from flexsat_ros import params
+from flexsat_ros.model.loop import num_samples, simulate
+from flexsat_ros.sil import parse_status
 
 DEFAULT_TIMEOUT = 20.0     # s: generous, the machine is shared
 
@@ -182,10 +192,8 @@ class RosClient:
         return {d.name: d for d in resp.descriptors}
 
     def set_parameters(self, node: str, values: dict[str, Any]) -> dict:
-        """Set each value as its own Parameter message; returns {name: SetParametersResult}.
-
-        A value may be a ready rcl_interfaces ParameterValue (to send an exact wire type).
-        """
+        """One set_parameters request, each value its own Parameter (typed as Python types it, or a
+        ready rcl_interfaces ParameterValue); returns {name: SetParametersResult}."""
         req = SetParameters.Request()
         for name, value in values.items():
             if isinstance(value, ParameterValue):
@@ -254,15 +262,13 @@ def wait_exit(proc, timeout: float) -> int:
 
 def plant_status(text: str) -> dict:
     """The plant's final 'run complete: key=value, ...' line as a dict (numbers converted)."""
-    from flexsat_ros.sil import parse_status
     status = parse_status(text)
     assert status, f'no "run complete:" line in the plant output:\n{text[-3000:]}'
     return status
 
 
 def rel_dev(a, b) -> float:
-    """max |a - b| / max(|b|, tiny) over arrays, relative to the largest |b| of the series."""
-    import numpy as np
+    """max |a - b| over a series, relative to the largest |b| of that series."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     scale = max(float(np.max(np.abs(b))), 1e-300)
     return float(np.max(np.abs(a - b))) / scale
@@ -284,8 +290,6 @@ def write_params(path, values: dict) -> str:
     A node-name key ('plant:') only matches the node in the root namespace, so namespaced test runs
     need this; each node picks its own names from the table and ignores the rest.
     """
-    import yaml
-    from flexsat_ros import params
     body = {p.name: values[p.name] for p in params.TABLE}
     with open(path, 'w') as f:
         yaml.safe_dump({'/**': {'ros__parameters': body}}, f, sort_keys=False)
@@ -313,10 +317,12 @@ class Loop:
         from geometry_msgs.msg import WrenchStamped
         from sensor_msgs.msg import JointState
         self.procs, self.ros, self.params_file, self.ns = procs, ros, params_file, ns
-        self.meas = ros.subscribe(JointState, topic(m.MEASUREMENT, ns))
-        self.torque = ros.subscribe(WrenchStamped, topic(m.TORQUE, ns))
+        # Measurement last: our endpoints reach a new plant in creation order, so once it counts our
+        # measurement subscription (and starts) it knows the others too.
         self.truth = ros.subscribe(JointState, topic(m.TRUTH, ns))
+        self.torque = ros.subscribe(WrenchStamped, topic(m.TORQUE, ns))
         self.state = ros.subscribe(JointState, topic(m.CONTROLLER_STATE, ns))
+        self.meas = ros.subscribe(JointState, topic(m.MEASUREMENT, ns))
         self.reference = procs.start_node('reference', node_args(params_file, ns=ns))
         self.controller = procs.start_node('controller', node_args(params_file, ns=ns))
         self.wait_ready(self.reference, 'reference')
@@ -331,7 +337,6 @@ class Loop:
 
     def start_plant(self, values: dict, name: str, *assignments: str):
         """Start a plant for ``values`` (its own params file), waiting for the controller and us."""
-        import os
         pfile = write_params(os.path.join(os.path.dirname(self.params_file), f'{name}.yaml'), values)
         # Our torque subscription matched to the controller: every torque will reach us.
         self.ros.wait_matched(self.torque.sub)
@@ -344,7 +349,6 @@ class Loop:
 
         Waits until we hold the truth of every sample and (``all_torques``) a torque for each.
         """
-        from flexsat_ros.model.loop import num_samples
         K = num_samples(values)
         t0 = time.monotonic()
         plant = self.start_plant(values, name, *assignments)
@@ -355,8 +359,8 @@ class Loop:
         # The plant waits for its last messages to be acknowledged before it exits, so they are here;
         # the wait only covers our executor not having run the callbacks yet.
         self.ros.wait_for(
-            lambda: len(self.truth.by_stamp()) >= K + 1 and len(self.torque.by_stamp()) >= K * all_torques,
-            10.0,
+            lambda: (len(self.truth.by_stamp()) >= K + 1
+                     and len(self.torque.by_stamp()) >= (K if all_torques else 0)), 10.0,
             lambda: f'{K + 1} truth and {K} torque samples (have {len(self.truth.by_stamp())}, '
                     f'{len(self.torque.by_stamp())})')
         return dict(meas=self.meas, torque=self.torque, truth=self.truth, status=status, wall=wall,
@@ -369,10 +373,9 @@ def run_lockstep(procs, ros: RosClient, tmp_path, values: dict, ns: str | None =
     return loop.fly(values)
 
 
-def compare_with_simulate(run: dict, values: dict, rel_tol: float = 1e-9, label: str = "lockstep") -> dict:
-    """Deviations of the ROS run from simulate(values); asserts every one is below ``rel_tol``."""
-    import numpy as np
-    from flexsat_ros.model.loop import simulate
+def compare_with_simulate(run: dict, values: dict, rel_tol: float = 1e-9, label: str = 'lockstep') -> dict:
+    """Deviations of a run (from :meth:`Loop.fly`) from simulate(values), per series relative to the
+    series' largest value; asserts each is at most ``rel_tol``."""
     ref = simulate(values)
     K, N = run['K'], ref.num_modes
     T = round(1e9 / values['rate_hz'])
@@ -411,7 +414,6 @@ def compare_with_simulate(run: dict, values: dict, rel_tol: float = 1e-9, label:
 
 def truth_arrays(msgs: list, num_modes: int):
     """Truth messages (one per stamp, in stamp order) as (t_ns, X rows like LoopResult.X, u, tip)."""
-    import numpy as np
     N = num_modes
     t, X, u, tip = [], [], [], []
     for msg in msgs:

@@ -19,8 +19,8 @@ from std_srvs.srv import Trigger
 from flexsat_ros import messages as m
 from flexsat_ros import params
 from flexsat_ros.model.loop import PlantModel, num_samples, period_ns, simulate
-from rosclient import (Loop, Responder, compare_with_simulate, node_args, plant_status, rel_dev,  # noqa: F401
-                       ros, topic, truth_arrays, wait_exit, write_params)
+from rosclient import (Loop, Responder, compare_with_simulate, node_args, plant_status, rel_dev,
+                       ros, topic, truth_arrays, wait_exit, write_params)  # noqa: F401 (ros: fixture)
 
 pytestmark = pytest.mark.ros
 
@@ -64,7 +64,7 @@ def fault_warnings(text: str, phrase: str) -> int:
     return sum(1 for line in text.splitlines() if '[WARN]' in line and phrase in line)
 
 
-# --- (a) lost torques ----------------------------------------------------------------------------------
+# --- (a) lost torques ---------------------------------------------------------------------------------
 def test_timeouts_hold_and_zero_and_no_controller(procs, ros, tmp_path):
     """/hold, /zero: we answer the first n samples with known torques, then go silent and set
     torque_timeout 0.05 s: every later sample times out, the plant holds the last torque (hold) or
@@ -125,7 +125,8 @@ def test_timeouts_hold_and_zero_and_no_controller(procs, ros, tmp_path):
     assert final.level == final.WARN
     values_kv = {kv.key: kv.value for kv in final.values}
     assert values_kv['timeouts'] == str(K_alone) and values_kv['done'] == 'True'
-    print(f'\ntimeouts: hold/zero {K - n} of {K}, alone {K_alone} of {K_alone} in {status["wall_time"]:.2f} s')
+    print(f'\ntimeouts: hold/zero {K - n} of {K}, alone {K_alone} of {K_alone} in '
+          f'{status["wall_time"]:.2f} s')
 
 
 def _final_diag(msg, cycles: int):
@@ -136,7 +137,7 @@ def _final_diag(msg, cycles: int):
     return None
 
 
-# --- (b) non-finite torques, (c) saturation -------------------------------------------------------------
+# --- (b) non-finite torques, (c) saturation -----------------------------------------------------------
 def test_nonfinite_torque_rejected_never_integrated(procs, ros, tmp_path):
     """We answer with u_k = 2 + 0.1 k but NaN at k = 5 and +-inf at k = 8, 9: those are rejected and
     counted, the plant applies its timeout_action torque (hold: the last applied) at once, and goes on."""
@@ -185,7 +186,7 @@ def test_torque_above_actuator_limit_is_clamped_and_counted(procs, ros, tmp_path
     print(f'\nclamped {n_clamped} of {K} torques')
 
 
-# --- (d) a controller killed and restarted ----------------------------------------------------------------
+# --- (d) a controller killed and restarted ------------------------------------------------------------
 def test_controller_sigkill_and_restart(procs, ros, tmp_path):
     values = dict(A1, duration=6.0, torque_timeout=0.2)
     K, T, ns = num_samples(values), period_ns(values['rate_hz']), '/kill'
@@ -220,7 +221,7 @@ def test_controller_sigkill_and_restart(procs, ros, tmp_path):
           f'{status["timeouts"]} timeouts, {len(after)} torques from the new controller, all {K} cycles')
 
 
-# --- (e) a plant restarted ----------------------------------------------------------------------------------
+# --- (e) a plant restarted ----------------------------------------------------------------------------
 def test_plant_restart_resets_controller_and_reference(procs, ros, tmp_path):
     """Two plant runs against the same controller and reference: the second starts at t = 0, so both
     detect time going back (estimates reset, maneuver restarted), and it matches simulate() too."""
@@ -242,7 +243,7 @@ def test_plant_restart_resets_controller_and_reference(procs, ros, tmp_path):
     assert max(dev1.values()) <= 1e-9 and max(dev2.values()) <= 1e-9
 
 
-# --- (f) realtime ---------------------------------------------------------------------------------------------
+# --- (f) realtime -------------------------------------------------------------------------------------
 def test_realtime_mode(procs, ros, tmp_path):
     """clock_mode realtime at 100 Hz for 3 s: the plant runs on its wall timer, counts missed deadlines
     and reports torque ages. Case A2 (ky_hat(0) = 0): with A1's ky_hat(0) = -1e5 a torque landing 3 ms

@@ -173,7 +173,8 @@ def test_invalid_values_are_rejected_and_old_value_kept(ros, nodes, node, name, 
 
 def test_plant_live_parameters_and_reference_target(ros, nodes):
     for node, name, value in [('plant', 'torque_timeout', 0.5), ('plant', 'timeout_action', 'zero'),
-                              ('plant', 'actuator_torque_limit', 10.0), ('plant', 'disturbance_enabled', True),
+                              ('plant', 'actuator_torque_limit', 10.0),
+                              ('plant', 'disturbance_enabled', True),
                               ('reference', 'target_pitch', -0.25), ('reference', 'omega_c', 0.1)]:
         old = ros.get(node, name)
         result = ros.set(node, name, value)
@@ -197,8 +198,9 @@ def test_set_parameters_batch_is_per_parameter(ros, nodes):
 # --- a gain change in the very next torque ---------------------------------------------------------
 def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
     """We play plant and reference for /gain/controller, one sample at a time; between samples we set
-    gamma, lam, Gamma, call ~/reset_estimates, set gamma again and a torque limit. Each torque equals AdaptiveLaw fed the same sequence
-    with the same changes at the same samples."""
+    gamma, lam, Gamma, call ~/reset_estimates, set gamma again and a torque limit. Each torque equals
+    AdaptiveLaw fed the same sequence with the same changes at the same samples, and differs from the
+    torque without the change."""
     ns = '/gain'
     T = round(1e9 / A1['rate_hz'])
     n = 45

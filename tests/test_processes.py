@@ -210,6 +210,39 @@ def test_kill_is_immediate():
     assert p.stop() == -signal.SIGKILL  # idempotent
 
 
+def test_kill_reaps_a_multithreaded_leader():
+    # A multi-threaded leader shows state 'Z' before its threads are gone, but cannot be
+    # reaped until they are: kill() must still return the exit status, not None.
+    for _ in range(5):
+        p = ManagedProcess(py('''
+            import threading, time
+            for _ in range(30):
+                threading.Thread(target=time.sleep, args=(60,), daemon=True).start()
+            print('ready', flush=True)
+            time.sleep(60)
+        ''')).start()
+        assert p.wait_for_output('ready', 10)
+        assert p.kill() == -signal.SIGKILL
+        assert not p.running and not processes._group_alive(p.pid)
+
+
+@pytest.mark.ros
+def test_kill_reaps_a_dds_node(ros_environ):
+    p = ManagedProcess(py('''
+        import time, rclpy
+        rclpy.init()
+        node = rclpy.create_node('victim')
+        print('ready', flush=True)
+        time.sleep(60)
+    '''), env=ros_environ).start()
+    try:
+        assert p.wait_for_output('ready', 30), p.output()
+        assert p.kill() == -signal.SIGKILL
+        assert p.returncode == -signal.SIGKILL and not p.running
+    finally:
+        p.kill()
+
+
 # ---------------------------------------------------------------------------- process sets
 
 def test_process_set_cleans_up_after_exception(tmp_path):

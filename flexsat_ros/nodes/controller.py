@@ -67,7 +67,7 @@ class ControllerNode(Node):
                 return
             if t < self._last_t:
                 self._restart(t)
-        if self._pending is not None:
+        if self._pending is not None and self._pending[0] != t:
             self.counts['superseded'] += 1
         v = self._refs.get(t)
         if v is None:
@@ -107,7 +107,9 @@ class ControllerNode(Node):
             f'sample time went back ({t * 1e-9:.3f} s < {self._last_t * 1e-9:.3f} s): plant restarted, '
             'estimates reset')
         self.law.reset()
-        self._refs = {k: v for k, v in self._refs.items() if k <= t}
+        # Any buffered sample may belong to the old run, even at the same stamp: the plant's resend
+        # makes the reference send the new run's samples again.
+        self._refs = {}
         self._last_t = None
 
     def _on_reset(self, request, response):

@@ -102,7 +102,7 @@ class PlantNode(Node):
         self._wall0 = time.monotonic()
         self.get_logger().info('run started')
         if self.mode == 'lockstep':
-            self.create_timer(min(RESEND_PERIOD, self.values['torque_timeout']) / 2, self._watchdog)
+            self._start_watchdog()
             self._send_sample()
         else:
             self._last_u = 0.0
@@ -173,6 +173,12 @@ class PlantNode(Node):
 
     def _fallback_torque(self) -> float:
         return self.u_applied if self.values['timeout_action'] == 'hold' else 0.0
+
+    def _start_watchdog(self):
+        if getattr(self, '_watchdog_timer', None) is not None:
+            self.destroy_timer(self._watchdog_timer)
+        period = min(RESEND_PERIOD, self.values['torque_timeout']) / 2
+        self._watchdog_timer = self.create_timer(period, self._watchdog)
 
     def _watchdog(self):
         if self.done:
@@ -303,6 +309,8 @@ class PlantNode(Node):
             self.values[name] = value
             if name == 'disturbance_enabled':
                 self.model.disturbance_enabled = value
+            if name == 'torque_timeout' and self.started and self.mode == 'lockstep':
+                self._start_watchdog()
             self.get_logger().info(f'{name} set to {value}')
 
 
