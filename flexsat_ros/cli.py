@@ -103,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
 # Subcommands whose options live with their module: (name, module, help).
 EXTRA_COMMANDS: list[tuple[str, str, str]] = [
     ('sil', 'flexsat_ros.sil', 'fly a run over ROS 2: node processes, recorded to a bag'),
+    ('regress', 'flexsat_ros.regress', 'drive a fresh controller with a recorded run, compare torques'),
+    ('report', 'flexsat_ros.report', 'summary and paper-style figure of a recorded run (bag)'),
 ]
 
 

@@ -118,3 +118,43 @@ def plot(tr: Trajectory, path: str, title: str = '') -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+# --- the `flexsat report BAG` subcommand: the same summary as `flexsat sim`, from a bag alone -----
+def add_arguments(p) -> None:
+    p.add_argument('bag', help='bag directory of a recorded run (flexsat sil / flexsat record)')
+    p.add_argument('--out', metavar='FILE.png', help='write the paper-style figure (PNG, PDF, SVG)')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+
+
+def run(a) -> int:
+    import json
+
+    import sys
+
+    from . import bag_run
+    from .bag import BagError
+
+    try:
+        rec = bag_run.load_run(a.bag)
+    except BagError as exc:   # missing, corrupt, not a flexsat run: one line, status 2
+        print(f'flexsat report: error: {exc}', file=sys.stderr)
+        return 2
+    tr, values = rec.trajectory, rec.values
+    m = metrics(tr)
+    case = rec.case or 'custom'
+    if a.out:
+        plot(tr, a.out, title=f'flexsat report {case} ({a.bag})')
+    if a.json:
+        print(json.dumps({'case': case, **m, 'bag': a.bag, 'num_modes': rec.num_modes,
+                          'rate_hz': values['rate_hz'], 'run_params_found': rec.run_params_found,
+                          'complete': rec.info.complete, **({'plot': a.out} if a.out else {})}))
+        return 0
+    print(f'flexsat report: {a.bag}: case {case}, N = {rec.num_modes}, {values["rate_hz"]:g} Hz, '
+          f'{m["final_time"]:g} s' + ('' if rec.run_params_found else
+                                      ' (no run parameters in the bag: defaults assumed)')
+          + ('' if rec.info.complete else ' (bag incomplete: recorder did not finish)'))
+    print(summary_text(m, case))
+    if a.out:
+        print(f'figure: {a.out}')
+    return 0

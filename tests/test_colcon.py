@@ -89,7 +89,8 @@ def test_colcon_install_layout(colcon_install):
         assert os.access(path, os.X_OK), f'{path} is not executable'
         assert path.read_text().startswith('#!'), f'{path} has no shebang'
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / PKG).is_file()
-    assert (prefix / 'share' / PKG / 'package.xml').read_text() == (REPO / 'package.xml').read_text()
+    installed_xml = prefix / 'share' / PKG / 'package.xml'
+    assert installed_xml.read_text() == (REPO / 'package.xml').read_text()
     configs = sorted(p.name for p in (REPO / 'config').glob('*.yaml'))
     installed = sorted(p.name for p in (prefix / 'share' / PKG / 'config').glob('*.yaml'))
     assert installed == configs

@@ -210,20 +210,24 @@ def test_kill_is_immediate():
     assert p.stop() == -signal.SIGKILL  # idempotent
 
 
-def test_kill_reaps_a_multithreaded_leader():
-    # A multi-threaded leader shows state 'Z' before its threads are gone, but cannot be
-    # reaped until they are: kill() must still return the exit status, not None.
-    for _ in range(5):
-        p = ManagedProcess(py('''
-            import threading, time
-            for _ in range(30):
-                threading.Thread(target=time.sleep, args=(60,), daemon=True).start()
-            print('ready', flush=True)
-            time.sleep(60)
-        ''')).start()
+def test_zombie_leader_with_live_threads_counts_as_running():
+    # A multi-threaded leader shows state 'Z' as soon as its own thread ends, but it cannot be
+    # reaped (and is not finished) until every thread has: e.g. while a SIGKILLed DDS node tears
+    # down.  Here the main thread ends alone, deterministically.
+    p = ManagedProcess(py('''
+        import ctypes, threading, time
+        threading.Thread(target=time.sleep, args=(60,), daemon=True).start()
+        print('ready', flush=True)
+        ctypes.CDLL(None).pthread_exit(None)   # only the main thread (the group leader) ends
+    ''')).start()
+    try:
         assert p.wait_for_output('ready', 10)
-        assert p.kill() == -signal.SIGKILL
+        assert wait_gone(p.pid, 5)   # the leader shows 'Z' now ...
+        assert p.running              # ... but the process is not finished
+        assert p.stop(timeout=0.3) == -signal.SIGTERM   # (no main thread left to take SIGINT)
         assert not p.running and not processes._group_alive(p.pid)
+    finally:
+        p.kill()
 
 
 @pytest.mark.ros

@@ -11,11 +11,8 @@ A repeated measurement (the plant resending an unanswered sample) gets the same 
 """
 from __future__ import annotations
 
-import rclpy
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
@@ -23,20 +20,15 @@ from .. import messages as m
 from ..model.adaptive import Gains
 from ..model.loop import make_law
 from . import parameters
+from .spin import run_node
 
 REFERENCE_BUFFER = 16   # reference samples kept for pairing
-
-
-def use_sim_time_by_default(node: Node) -> None:
-    """Nodes other than the plant follow /clock unless told otherwise (-p use_sim_time:=false)."""
-    if 'use_sim_time' not in node._parameter_overrides:
-        node.set_parameters([Parameter('use_sim_time', value=True)])
 
 
 class ControllerNode(Node):
     def __init__(self, **kwargs):
         super().__init__('controller', **kwargs)
-        use_sim_time_by_default(self)
+        parameters.use_sim_time_by_default(self)
         self.values = parameters.declare(self, 'controller')
         self.law = make_law(self.values)
         self.add_post_set_parameters_callback(self._on_params)
@@ -130,21 +122,7 @@ class ControllerNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ControllerNode()
-        rclpy.spin(node)
-    except parameters.StartupParameterError as exc:
-        print(f'controller: error: {exc}', flush=True)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node('controller', ControllerNode, args)
 
 
 if __name__ == '__main__':

@@ -79,3 +79,9 @@ def validate(changes: list[Parameter]) -> SetParametersResult:
 def changed_values(changes: list[Parameter]) -> dict:
     """The table parameters among ``changes``, as plain values (for post-set callbacks)."""
     return {p.name: _value(p) for p in changes if p.name in params.BY_NAME}
+
+
+def use_sim_time_by_default(node) -> None:
+    """Nodes other than the plant follow /clock unless told otherwise (-p use_sim_time:=false)."""
+    if 'use_sim_time' not in node._parameter_overrides:
+        node.set_parameters([Parameter('use_sim_time', value=True)])

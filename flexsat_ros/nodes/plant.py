@@ -19,10 +19,9 @@ import math
 import time
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
-from rclpy.executors import ExternalShutdownException
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -33,6 +32,7 @@ from ..model.integrate import NonFiniteError, PlantIntegrator
 from ..model.loop import PlantModel, num_samples
 from . import parameters
 from .faults import BurstLog
+from .spin import run_node
 
 RESEND_PERIOD = 0.1     # s (wall), lockstep
 HOLD_BINS = 10          # realtime torque-arrival resolution per period
@@ -280,6 +280,15 @@ class PlantNode(Node):
         self.done = True
         self._publish_diagnostics()
 
+    def on_exit(self):
+        """Let the last messages leave before the participant goes."""
+        for pub in (self.pub_truth, self.pub_clock, self.pub_diag):
+            pub.wait_for_all_acked(Duration(seconds=2.0))
+
+    @property
+    def exit_status(self) -> int:
+        return 1 if self.failed else 0
+
     def status(self) -> dict:
         wall = time.monotonic() - self._wall0 if self._wall0 else 0.0
         sim = self.model.t_ns * 1e-9
@@ -315,26 +324,8 @@ class PlantNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PlantNode()
-        with np.errstate(over='ignore', invalid='ignore'):   # divergence is reported once, by _fail
-            while rclpy.ok() and not node.done:
-                rclpy.spin_once(node, timeout_sec=0.5)
-        # Let the last messages leave before the participant goes.
-        for pub in (node.pub_truth, node.pub_clock, node.pub_diag):
-            pub.wait_for_all_acked(rclpy.duration.Duration(seconds=2.0))
-    except parameters.StartupParameterError as exc:
-        print(f'plant: error: {exc}', flush=True)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 1 if node is not None and node.failed else 0
+    with np.errstate(over='ignore', invalid='ignore'):   # divergence is reported once, by _fail
+        return run_node('plant', PlantNode, args, until=lambda node: node.done)
 
 
 if __name__ == '__main__':

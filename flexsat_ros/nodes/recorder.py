@@ -17,6 +17,14 @@ stamp; read from the CDR bytes after the 4-byte encapsulation header), else the 
 A topic enters the bag with its first message, with the QoS its publishers offer (what ``ros2 bag``
 records); topics that never got a message are added, with their publishers' QoS if any, at the end.
 
+Start gate (``start_gate``, on by default): the lockstep plant starts when it has
+``min_subscribers`` measurement subscribers, but it cannot know whether this recorder has matched
+the *other* publishers (reference, torque, truth, controller state, clock); whatever they send
+before that is lost to the bag. So the measurement subscription is created only once every other
+recorded loop topic has a matched publisher (plus ``GATE_SETTLE``), or after
+``start_gate_timeout`` with a warning naming the unmatched topics. The plant then cannot start
+before the recorder hears the whole loop.
+
 The open chunk is flushed every ``flush_period`` seconds, so SIGKILL loses at most that much.
 SIGINT/SIGTERM: messages already received are drained, the bag is finalized, its path and
 per-topic counts printed. ``run_params_file`` (a ROS params YAML with the run's resolved
@@ -66,6 +74,9 @@ DEFAULT_TOPICS = {
     '/rosout': 'rcl_interfaces/msg/Log',
 }
 
+#: Loop topics the start gate waits for (those of them that are recorded).
+GATE_TOPICS = (m.REFERENCE, m.TORQUE, m.TRUTH, m.CONTROLLER_STATE, m.CLOCK)
+GATE_SETTLE = 0.1    # s after the last gate topic matched before subscribing to the measurement
 DRAIN_IDLE = 0.1     # s without a new message that ends the drain after a stop signal
 DRAIN_MAX = 2.0      # s at most spent draining
 
@@ -158,6 +169,14 @@ PARAMETERS = {
     'qos_depth': (10000, _descriptor('qos_depth', _T.PARAMETER_INTEGER,
                                      'history depth of each subscription [messages]',
                                      int_range=(1, 1_000_000))),
+    'start_gate': (True, _descriptor('start_gate', _T.PARAMETER_BOOL,
+                                     'subscribe to the measurement only once every other '
+                                     'recorded loop topic has a matched publisher (so the '
+                                     'lockstep plant cannot start before the recorder hears '
+                                     'the whole loop)')),
+    'start_gate_timeout': (30.0, _descriptor('start_gate_timeout', _T.PARAMETER_DOUBLE,
+                                             'open the start gate anyway after this long [s]',
+                                             float_range=(0.0, 3600.0))),
     'run_params_file': ('', _descriptor('run_params_file', _T.PARAMETER_STRING,
                                         "ROS params YAML of the run's resolved parameters, "
                                         'embedded in the bag metadata (custom_data)')),
@@ -216,17 +235,31 @@ class RecorderNode(Node):
         self._pending_types: dict[str, None] = {}   # names waiting for a publisher to tell the type
         self.received = 0
         self.closed = False
+        self.subs: dict[str, object] = {}
         try:
             self.writer = make_writer(self.bag_dir, custom, compression=v['compression'],
                                       chunk_size=v['chunk_size'], max_bag_size=v['max_bag_size'],
                                       max_bag_duration=v['max_bag_duration'])
         except bagmod.BagError as exc:
             raise StartupError(str(exc)) from None
+        self._gate_topic = self.resolve_topic_name(m.MEASUREMENT)
+        gated = v['start_gate'] and self._gate_topic in wanted and wanted[self._gate_topic]
+        self._gate: list[str] | None = None
+        if gated:
+            resolved = [self.resolve_topic_name(t) for t in GATE_TOPICS]
+            self._gate = [t for t in resolved if t in wanted and wanted[t]]
+            self._gate_deadline = time.monotonic() + v['start_gate_timeout']
+            self._gate_since: float | None = None
         for name, type_name in wanted.items():
             if type_name is None:
                 self._pending_types[name] = None
+            elif gated and name == self._gate_topic:
+                self.types[name] = type_name_of(message_class(type_name))  # subscribed later
+                self.counts[name] = 0
             else:
                 self._subscribe(name, type_name)
+        if gated:
+            self.check_gate()
         if self._pending_types:
             self._type_timer = self.create_timer(0.1, self._discover_types)
 
@@ -256,7 +289,29 @@ class RecorderNode(Node):
         if name == '/rosout':   # its publishers keep recent logs for late joiners: take them
             qos = QoSProfile(history=qos.history, depth=qos.depth, reliability=qos.reliability,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.create_subscription(cls, name, self._callback(name), qos, raw=True)
+        self.subs[name] = self.create_subscription(cls, name, self._callback(name), qos, raw=True)
+
+    def check_gate(self) -> None:
+        """Subscribe to the measurement once the other loop topics have matched publishers."""
+        if self._gate is None:
+            return
+        now = time.monotonic()
+        missing = [t for t in self._gate if self.subs[t].get_publisher_count() < 1]
+        if missing:
+            self._gate_since = None
+            if now < self._gate_deadline:
+                return
+            self.get_logger().warning(
+                f'start gate timed out: no publisher matched on {", ".join(missing)}; '
+                f'recording {self._gate_topic} anyway (those topics may miss messages)')
+        else:
+            if self._gate_since is None:
+                self._gate_since = now
+            if now - self._gate_since < GATE_SETTLE:
+                return
+        self._gate = None
+        self._subscribe(self._gate_topic, self.types[self._gate_topic])
+        self.get_logger().info(f'loop publishers matched: recording {self._gate_topic}')
 
     def _callback(self, topic: str):
         writer, counts = self.writer, self.counts
@@ -340,7 +395,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 def main(args=None):
     args = list(sys.argv if args is None else args)
     prog = args[0] if args else 'recorder'
-    prog = prog if ' ' in prog else os.path.basename(prog)
+    prog = prog if ' ' in prog else os.path.basename(prog).removesuffix('.py')
     opts = build_parser(prog).parse_args(rclpy.utilities.remove_ros_args(args)[1:])
 
     stop = {'signals': 0}
@@ -362,7 +417,8 @@ def main(args=None):
         period = node.values['flush_period']
         next_flush = time.monotonic() + period
         while not stop['signals'] and rclpy.ok():
-            executor.spin_once(timeout_sec=min(0.1, period))
+            executor.spin_once(timeout_sec=min(0.1 if node._gate is None else 0.02, period))
+            node.check_gate()
             now = time.monotonic()
             if now >= next_flush:
                 node.writer.flush()

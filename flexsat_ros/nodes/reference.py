@@ -11,22 +11,20 @@ target_pitch, zeta_c, omega_c change at run time from the last published sample 
 """
 from __future__ import annotations
 
-import rclpy
 from geometry_msgs.msg import Vector3Stamped
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from .. import messages as m
 from ..model.loop import make_generator
 from . import parameters
-from .controller import use_sim_time_by_default
+from .spin import run_node
 
 
 class ReferenceNode(Node):
     def __init__(self, **kwargs):
         super().__init__('reference', **kwargs)
-        use_sim_time_by_default(self)
+        parameters.use_sim_time_by_default(self)
         self.values = parameters.declare(self, 'reference')
         self.gen = make_generator(self.values)
         self.add_post_set_parameters_callback(self._on_params)
@@ -88,21 +86,7 @@ class ReferenceNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ReferenceNode()
-        rclpy.spin(node)
-    except parameters.StartupParameterError as exc:
-        print(f'reference: error: {exc}', flush=True)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node('reference', ReferenceNode, args)
 
 
 if __name__ == '__main__':

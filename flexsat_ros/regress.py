@@ -1,0 +1,298 @@
+"""`flexsat regress BAG`: does today's controller answer a recorded run with the recorded torques?
+
+    flexsat regress BAG [--params-file F] [-p name:=value ...] [--tolerance X] [--json]
+
+Starts a fresh controller node process (its own ROS domain, localhost discovery) with the run's
+controller parameters from the bag (the recorder's custom_data), overlaid by the controller
+section of ``--params-file`` and then by ``-p`` (controller parameters only). Then drives it in
+lockstep from the recording, as the plant did: for each recorded sample t_k, publish the recorded
+reference v(t_k), /clock = t_k and the recorded measurement, wait for the torque stamped t_k
+(resending after ``RESEND_PERIOD`` like the plant), and compare it with the recorded torque.
+
+Prints the largest deviation |u - u_recorded| (absolute, and relative to the largest recorded
+|u|) and where it occurs. Exit status: 0 if the relative deviation is within ``--tolerance``
+(default 1e-12; an unchanged controller gives exactly 0), 1 above it, 2 for bad input (missing or corrupt
+bag, no loop topics, bad parameter), 3 if the controller failed to start or stopped answering.
+Run-time parameter changes recorded on /parameter_events are not replayed.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import yaml
+
+from . import bag_run, params
+from . import messages as m
+from .bag import BagError
+from .processes import ProcessSet, claim_domain_id, ros_env
+
+RESEND_PERIOD = 0.2       # s (wall) before an unanswered sample is sent again
+ANSWER_TIMEOUT = 10.0     # s (wall) for one torque
+START_TIMEOUT = 30.0      # s for the controller to come up and match
+DEFAULT_TOLERANCE = 1e-12  # relative to max |u_recorded|: round-off, well below any gain change
+
+
+class RegressError(Exception):
+    """The controller could not be driven (did not start, crashed, stopped answering)."""
+
+
+def controller_values(bag_values: dict, params_file: str | None = None,
+                      assignments=()) -> tuple[dict, dict]:
+    """(controller parameters, overrides): the bag's, then the file's, then -p ones."""
+    names = {p.name for p in params.TABLE if p.node == 'controller'}
+    values = {n: bag_values[n] for n in names}
+    overrides: dict = {}
+    if params_file:
+        overrides.update({k: v for k, v in params.load_params_file(params_file).items()
+                          if k in names})
+    for text in assignments:
+        name, value = params.parse_assignment(text)
+        if name not in names:
+            raise params.ParameterError(
+                f'{name}: belongs to the {params.BY_NAME[name].node}, regress runs the controller '
+                f'only; controller parameters: {", ".join(sorted(names))}')
+        overrides[name] = value
+    values.update(overrides)
+    return values, overrides
+
+
+@dataclass
+class RegressResult:
+    bag: str
+    samples: int
+    stamps: np.ndarray = field(repr=False)      # [ns]
+    u_recorded: np.ndarray = field(repr=False)
+    u: np.ndarray = field(repr=False)
+    values: dict = field(default_factory=dict)
+    overrides: dict = field(default_factory=dict)
+    run_params_found: bool = True
+    resends: int = 0
+    wall_time: float = 0.0
+
+    @property
+    def deviation(self) -> np.ndarray:
+        return np.abs(self.u - self.u_recorded)
+
+    @property
+    def max_abs(self) -> float:
+        return float(self.deviation.max()) if self.samples else 0.0
+
+    @property
+    def scale(self) -> float:
+        return float(np.abs(self.u_recorded).max()) if self.samples else 0.0
+
+    @property
+    def max_rel(self) -> float:
+        return self.max_abs / self.scale if self.scale > 0 else (0.0 if self.max_abs == 0 else
+                                                                 math.inf)
+
+    @property
+    def worst(self) -> int:
+        return int(np.argmax(self.deviation)) if self.samples else 0
+
+
+def _load_inputs(bag_dir: str):
+    streams, info, names = bag_run.read_streams(bag_dir, ('measurement', 'reference', 'torque'))
+    for role in ('measurement', 'reference', 'torque'):
+        if role not in names:
+            raise bag_run.RunDataError(f'{bag_dir}: no {bag_run.ROLES[role]} topic in the bag '
+                                       f'(has: {", ".join(sorted(info.topics)) or "nothing"})')
+    meas, ref, torque = streams['measurement'], streams['reference'], streams['torque']
+    stamps = sorted(set(meas) & set(ref) & set(torque))
+    if not stamps:
+        raise bag_run.RunDataError(f'{bag_dir}: no sample with measurement, reference and torque '
+                                   f'(measurement {len(meas)}, reference {len(ref)}, '
+                                   f'torque {len(torque)})')
+    return stamps, meas, ref, torque
+
+
+def regress(bag_dir, params_file: str | None = None, assignments=(), *,
+            answer_timeout: float = ANSWER_TIMEOUT, keep_logs: bool = False) -> RegressResult:
+    """Drive a fresh controller with the recording; see the module docstring."""
+    bag_dir = str(bag_dir)
+    stamps, meas, ref, torque = _load_inputs(bag_dir)
+    bag_values, found = bag_run.run_parameters(bag_dir)
+    values, overrides = controller_values(bag_values, params_file, assignments)
+    work = tempfile.mkdtemp(prefix='flexsat_regress_')
+    pfile = os.path.join(work, 'controller.yaml')
+    with open(pfile, 'w') as f:
+        yaml.safe_dump({'controller': {'ros__parameters': values}}, f, sort_keys=False)
+    ok = False
+    try:
+        with claim_domain_id() as lease, ProcessSet(
+                env=ros_env(lease.domain_id, log_dir=os.path.join(work, 'ros_log')),
+                log_dir=work) as procs:
+            ctl = procs.start_node('controller', ['--ros-args', '--params-file', pfile])
+            try:
+                u, resends, wall = _drive(lease.domain_id, ctl, stamps, meas, ref, answer_timeout)
+            except RegressError as exc:
+                raise RegressError(f'{exc} (logs in {work})') from None
+        ok = True
+    finally:
+        if ok and not keep_logs:
+            shutil.rmtree(work, ignore_errors=True)
+    u_rec = np.array([torque[t].wrench.torque.z for t in stamps])
+    return RegressResult(bag_dir, len(stamps), np.array(stamps), u_rec, np.array(u), values,
+                         overrides, found, resends, wall)
+
+
+def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float):
+    """Lockstep: publish reference, clock, measurement of t_k; wait for the torque of t_k."""
+    import rclpy
+    from geometry_msgs.msg import Vector3Stamped, WrenchStamped
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+
+    saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
+                                            'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS')}
+    os.environ.update(ros_env(domain_id, base={}))
+    for k in ('ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS'):
+        os.environ.pop(k, None)
+    ctx = Context()
+    rclpy.init(context=ctx, args=[], domain_id=domain_id)
+    node = executor = None
+    try:
+        node = rclpy.create_node('flexsat_regress', context=ctx, enable_rosout=False,
+                                 start_parameter_services=False)
+        pub_meas = node.create_publisher(JointState, m.MEASUREMENT, m.LOOP_QOS)
+        pub_ref = node.create_publisher(Vector3Stamped, m.REFERENCE, m.LOOP_QOS)
+        pub_clock = node.create_publisher(Clock, m.CLOCK, m.LOOP_QOS)
+        answers: dict[int, float] = {}
+
+        def on_torque(msg):
+            answers.setdefault(m.to_ns(msg.header.stamp), msg.wrench.torque.z)
+        sub = node.create_subscription(WrenchStamped, m.TORQUE, on_torque, m.LOOP_QOS)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+
+        def alive():
+            if not ctl.running:
+                raise RegressError(f'controller exited with status {ctl.returncode}: '
+                                   f'{_tail(ctl.output())}')
+
+        deadline = time.monotonic() + START_TIMEOUT
+        while not (pub_meas.get_subscription_count() and pub_ref.get_subscription_count()
+                   and sub.get_publisher_count()):
+            alive()
+            if time.monotonic() > deadline:
+                raise RegressError(f'controller did not come up within {START_TIMEOUT:g} s: '
+                                   f'{_tail(ctl.output())}')
+            executor.spin_once(timeout_sec=0.05)
+
+        clock = Clock()
+        u: list[float] = []
+        resends = 0
+        t0 = time.monotonic()
+
+        def send(t):
+            pub_ref.publish(ref[t])
+            m.set_stamp(clock.clock, t)
+            pub_clock.publish(clock)
+            pub_meas.publish(meas[t])
+
+        for t in stamps:
+            send(t)
+            first = last = time.monotonic()
+            while t not in answers:
+                executor.spin_once(timeout_sec=0.05)
+                if t in answers:
+                    break
+                now = time.monotonic()
+                if now - first > answer_timeout:
+                    alive()
+                    raise RegressError(f'controller gave no torque for t = {t * 1e-9:.6f} s within '
+                                       f'{answer_timeout:g} s ({len(u)} samples answered)')
+                if now - last > RESEND_PERIOD:
+                    alive()
+                    send(t)
+                    resends += 1
+                    last = now
+            u.append(answers.pop(t))
+            for stale in [s for s in answers if s <= t]:   # answers to resends
+                del answers[stale]
+        return u, resends, time.monotonic() - t0
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _tail(text: str, lines: int = 5) -> str:
+    return ' | '.join(text.strip().splitlines()[-lines:]) or '(no output)'
+
+
+def _fmt(values: dict) -> str:
+    return ', '.join(f'{k}={v}' for k, v in values.items())
+
+
+# --- the `flexsat regress` subcommand --------------------------------------------------------------
+def add_arguments(p) -> None:
+    p.add_argument('bag', help='bag directory of a recorded run')
+    p.add_argument('--params-file', help='ROS 2 parameter file; its controller section overrides '
+                   "the bag's")
+    p.add_argument('-p', dest='assignments', action='append', default=[], metavar='NAME:=VALUE',
+                   help='set one controller parameter (repeatable)')
+    p.add_argument('--tolerance', type=float, default=DEFAULT_TOLERANCE, metavar='X',
+                   help='largest accepted max |u - u_recorded| / max |u_recorded| '
+                        f'(default {DEFAULT_TOLERANCE:g})')
+    p.add_argument('--timeout', type=float, default=ANSWER_TIMEOUT, metavar='S',
+                   help=f'wall time to wait for one torque (default {ANSWER_TIMEOUT:g} s)')
+    p.add_argument('--json', action='store_true', help='print one JSON object')
+
+
+def _usage_error(text: str) -> int:
+    print(f'flexsat regress: error: {text}', file=sys.stderr)
+    return 2
+
+
+def run(a) -> int:
+    if not (a.tolerance >= 0 and math.isfinite(a.tolerance)):
+        return _usage_error(f'--tolerance: {a.tolerance!r} is not a finite number >= 0')
+    if not a.timeout > 0:
+        return _usage_error(f'--timeout: {a.timeout!r} is not > 0')
+    try:
+        r = regress(a.bag, a.params_file, a.assignments, answer_timeout=a.timeout)
+    except (BagError, params.ParameterError) as exc:
+        return _usage_error(str(exc))
+    except RegressError as exc:
+        print(f'flexsat regress: error: {exc}', file=sys.stderr)
+        return 3
+    passed = r.max_rel <= a.tolerance
+    k = r.worst
+    if a.json:
+        print(json.dumps({
+            'bag': r.bag, 'samples': r.samples, 'max_abs_deviation': r.max_abs,
+            'max_rel_deviation': r.max_rel, 'max_abs_recorded_torque': r.scale,
+            't_max_deviation': float(r.stamps[k] * 1e-9), 'u_recorded_at_max': float(r.u_recorded[k]),
+            'u_at_max': float(r.u[k]), 'tolerance': a.tolerance, 'passed': passed,
+            'overrides': r.overrides, 'run_params_found': r.run_params_found,
+            'resends': r.resends, 'wall_time': r.wall_time}))
+        return 0 if passed else 1
+    source = 'from the bag' if r.run_params_found else 'defaults (no run parameters in the bag)'
+    print(f'flexsat regress: {r.bag}: {r.samples} samples in {r.wall_time:.2f} s, controller '
+          f'parameters {source}' + (f', overridden: {_fmt(r.overrides)}' if r.overrides else ''))
+    print(f'  max |u - u_recorded| = {r.max_abs:.3e} N m at t = {r.stamps[k] * 1e-9:.6g} s '
+          f'(u = {r.u[k]:.10g}, recorded {r.u_recorded[k]:.10g})')
+    print(f'  relative to max |u_recorded| = {r.scale:.6g} N m: {r.max_rel:.3e}')
+    if passed:
+        print(f'PASS: relative deviation {r.max_rel:.3e} <= tolerance {a.tolerance:g}')
+        return 0
+    print(f'FAIL: relative deviation {r.max_rel:.3e} > tolerance {a.tolerance:g}')
+    return 1

@@ -1,0 +1,296 @@
+"""The recorder node against a real lockstep run: real processes, real DDS, real bags.
+
+A short A1 run (3 s of sim time) is flown with the recorder started first and the plant waiting
+for two measurement subscribers (controller + recorder); the bag is then read by independent
+readers (mcap + mcap_ros2's decoder; rosbags' AnyReader) and its per-topic counts compared with
+what the plant says it published. Crash cases: SIGINT finalizes (summary, footer); SIGKILL leaves
+a bag flexsat_ros.bag reads up to its last chunk, which is at most ~1 s (flush period) old.
+
+``record_run`` is also used by tests/test_replay.py and tests/test_regress_report.py.
+"""
+from __future__ import annotations
+
+import collections
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import yaml
+
+from flexsat_ros import bag_run, params
+from flexsat_ros.bag import bag_info, read_bag
+from flexsat_ros.nodes import recorder
+from flexsat_ros.processes import ProcessSet, ros_env
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[1]
+A1 = str(REPO / 'config' / 'A1.yaml')
+LOOP = ('/flexsat/measurement', '/flexsat/reference', '/flexsat/torque', '/flexsat/truth',
+        '/flexsat/controller_state', '/clock')
+DEFAULT_TOPICS = (*LOOP, '/diagnostics', '/parameter_events', '/rosout')
+
+
+@dataclass
+class RunRecord:
+    bag: Path
+    run_params: Path
+    values: dict
+    status: dict          # the plant's 'run complete' counters
+    recorder_output: str
+    recorder_rc: int | None
+    case: str = 'A1'
+
+
+def write_run_params(path: Path, values: dict) -> Path:
+    """The run's resolved parameters as one ROS params file (as `flexsat sil` writes it)."""
+    doc = {}
+    for p in params.TABLE:
+        if p.node in params.NODES:
+            doc.setdefault(p.node, {'ros__parameters': {}})['ros__parameters'][p.name] = values[p.name]
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def parse_status(text: str) -> dict:
+    match = re.search(r'run complete: (.*)', text)
+    assert match, f'plant did not complete:\n{text[-3000:]}'
+    out = {}
+    for item in match.group(1).split(', '):
+        key, _, value = item.partition('=')
+        try:
+            out[key] = int(value)
+        except ValueError:
+            out[key] = value
+    return out
+
+
+def record_run(procs: ProcessSet, tmp: Path, *, duration: float = 3.0, assignments=(),
+               recorder_args=(), stop: str = 'int', kill_after: float = 1.5,
+               name: str = 'run') -> RunRecord:
+    """Fly one lockstep run with the recorder started first; stop it with SIGINT (or 'kill')."""
+    values = params.resolve(A1, [f'duration:={duration}', *assignments])
+    rp = write_run_params(tmp / f'{name}_params.yaml', values)
+    bag = tmp / name
+    rec = procs.start_node('recorder', ['--bag', str(bag), '--case', 'A1', *recorder_args,
+                                        '--ros-args', '-p', f'run_params_file:={rp}'],
+                           name=f'recorder_{name}')
+    assert rec.wait_for_output('recording', 15), rec.output()
+    args = ['--ros-args', '--params-file', str(rp)]
+    ctl = procs.start_node('controller', args, name=f'controller_{name}')
+    ref = procs.start_node('reference', args, name=f'reference_{name}')
+    plant = procs.start_node('plant', [*args, '-p', 'min_subscribers:=2'], name=f'plant_{name}')
+    assert plant.wait(60) == 0, plant.output()
+    status = parse_status(plant.output())
+    ctl.stop()
+    ref.stop()
+    if stop == 'kill':
+        time.sleep(kill_after)
+        rec.kill()
+    else:
+        rec.stop()
+    return RunRecord(bag, rp, values, status, rec.output(), rec.returncode)
+
+
+@pytest.fixture(scope='module')
+def recorded(ros_domain_id, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp('recorded')
+    with ProcessSet(env=ros_env(ros_domain_id, log_dir=str(tmp / 'ros_log')),
+                    log_dir=tmp / 'procs') as procs:
+        yield record_run(procs, tmp)
+
+
+def expected_counts(status: dict) -> dict:
+    """Per-topic counts the plant's counters imply (lockstep: K samples, K + 1 states)."""
+    return {'/flexsat/measurement': status['published_measurement'],
+            '/flexsat/truth': status['published_truth'],
+            '/clock': status['published_clock']}
+
+
+# --------------------------------------------------------------------------------------------
+def test_counts_match_what_the_nodes_published(recorded):
+    K = recorded.status['cycles']
+    assert K == 300 and recorded.status['timeouts'] == 0
+    info = bag_info(recorded.bag)
+    assert info.complete
+    counts = {t: ti.message_count for t, ti in info.topics.items()}
+    assert set(counts) == set(DEFAULT_TOPICS)
+    for topic, n in expected_counts(recorded.status).items():
+        assert counts[topic] == n, topic
+    resends = recorded.status['resends']
+    assert counts['/flexsat/measurement'] == K + resends
+    assert counts['/flexsat/truth'] == K + 1
+    assert counts['/clock'] == K + 1 + resends
+    assert counts['/flexsat/controller_state'] == K
+    assert K <= counts['/flexsat/torque'] <= K + resends    # a resent sample is answered again
+    assert counts['/diagnostics'] >= 1
+    # Distinct stamps: every sample once.
+    stamps = collections.defaultdict(set)
+    for msg in read_bag(recorded.bag, LOOP):
+        stamps[msg.topic].add(msg.publish_time_ns)
+    T = 10_000_000
+    assert stamps['/flexsat/measurement'] == {k * T for k in range(K)}
+    assert stamps['/flexsat/torque'] == {k * T for k in range(K)}
+    assert stamps['/flexsat/controller_state'] == {k * T for k in range(K)}
+    assert stamps['/flexsat/truth'] == stamps['/clock'] == {k * T for k in range(K + 1)}
+    assert stamps['/flexsat/reference'] == {k * T for k in range(K + 2)}   # one sample ahead
+    assert f'recorded {info.message_count} messages' in recorded.recorder_output
+
+
+def test_times_qos_and_run_info(recorded):
+    from rclpy.serialization import deserialize_message
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+
+    last_log = {}
+    for msg in read_bag(recorded.bag):
+        # publish time = the message's own leading stamp
+        if msg.topic == '/clock':
+            stamp = deserialize_message(msg.data, Clock).clock
+            assert msg.publish_time_ns == stamp.sec * 10**9 + stamp.nanosec
+        elif msg.topic in ('/flexsat/measurement', '/flexsat/truth'):
+            stamp = deserialize_message(msg.data, JointState).header.stamp
+            assert msg.publish_time_ns == stamp.sec * 10**9 + stamp.nanosec
+        # log time = wall-clock receive time, in order per topic
+        assert abs(msg.log_time_ns - time.time_ns()) < 600e9
+        assert msg.log_time_ns >= last_log.get(msg.topic, 0)
+        last_log[msg.topic] = msg.log_time_ns
+    meta = bag_run.bag_metadata(recorded.bag)
+    assert meta['version'] == 9 and meta['storage_identifier'] == 'mcap'
+    qos = {e['topic_metadata']['name']: e['topic_metadata']['offered_qos_profiles']
+           for e in meta['topics_with_message_count']}
+    for topic in LOOP:   # offered by the loop nodes: reliable, volatile
+        assert qos[topic] and all(q['reliability'] == 'reliable' and q['durability'] == 'volatile'
+                                  for q in qos[topic]), topic
+    custom = meta['custom_data']
+    assert custom[recorder.RUN_CASE_KEY] == 'A1'
+    assert yaml.safe_load(custom[recorder.RUN_PARAMS_KEY]) == yaml.safe_load(
+        recorded.run_params.read_text())
+    assert (recorder.RUN_PARAMS_KEY, recorder.RUN_CASE_KEY) == (bag_run.RUN_PARAMS_KEY,
+                                                                 bag_run.RUN_CASE_KEY)
+    values, found = bag_run.run_parameters(recorded.bag)
+    assert found and values == recorded.values
+    # The same custom_data is in the MCAP file's rosbag2 metadata record.
+    assert bag_run._mcap_custom_data(recorded.bag)[recorder.RUN_CASE_KEY] == 'A1'
+
+
+def test_mcap_decoder_reads_every_message(recorded):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    counts = collections.Counter()
+    files = sorted(recorded.bag.glob('*.mcap'))
+    assert len(files) == 1
+    with open(files[0], 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count > 0
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            assert schema.encoding == 'ros2msg' and channel.message_encoding == 'cdr'
+            if channel.topic == '/flexsat/measurement':
+                assert list(decoded.name) == ['pitch'] and len(decoded.position) == 1
+            counts[channel.topic] += 1
+    assert counts == {t: ti.message_count for t, ti in bag_info(recorded.bag).topics.items()
+                      if ti.message_count}
+
+
+def test_rosbags_reads_every_message(recorded):
+    from rosbags.highlevel import AnyReader
+
+    counts = collections.Counter()
+    with AnyReader([recorded.bag]) as reader:
+        for conn, _t, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == '/flexsat/measurement':   # JointState with an empty effort array
+                assert list(msg.name) == ['pitch'] and len(msg.effort) == 0
+            counts[conn.topic] += 1
+    assert counts == {t: ti.message_count for t, ti in bag_info(recorded.bag).topics.items()
+                      if ti.message_count}
+
+
+def test_sigint_finalizes(recorded):
+    """The recorder was stopped with SIGINT: exit 0, every file has its summary and footer."""
+    from mcap.reader import make_reader
+
+    assert recorded.recorder_rc == 0, recorded.recorder_output
+    assert bag_info(recorded.bag).complete
+    for f in recorded.bag.glob('*.mcap'):
+        with open(f, 'rb') as fh:
+            assert make_reader(fh).get_summary() is not None
+    counts = {t: ti.message_count for t, ti in bag_info(recorded.bag).topics.items()}
+    for topic, n in counts.items():   # the printed per-topic counts
+        assert re.search(rf'^\s+{re.escape(topic)}\s+{n}$', recorded.recorder_output, re.M), topic
+
+
+def test_sigkill_loses_at_most_the_last_flush_period(procs, tmp_path):
+    """SIGKILL 1.5 s after the run (flush period 1 s): read_bag still has every message; split
+    files (0.3 s each) are all read; rosbags refuses the footerless last file, we do not."""
+    run = record_run(procs, tmp_path, duration=2.0, stop='kill', kill_after=1.5,
+                     recorder_args=['--max-bag-duration', '0.3'])
+    assert run.recorder_rc == -signal.SIGKILL
+    info = bag_info(run.bag)
+    assert not info.complete and len(info.files) >= 2
+    counts = collections.Counter(m.topic for m in read_bag(run.bag))
+    for topic, n in expected_counts(run.status).items():
+        assert counts[topic] == n, topic
+    assert counts['/flexsat/controller_state'] == run.status['cycles']
+    meta = bag_run.bag_metadata(run.bag)           # metadata.yaml lags by at most one chunk
+    assert 0 < meta['message_count'] <= sum(counts.values())
+    tr, values = bag_run.load(run.bag)             # a killed run still loads
+    assert len(tr.u) == run.status['cycles'] and values['duration'] == 2.0
+
+
+def test_existing_bag_directory_is_an_error(tmp_path, ros_environ):
+    bag = tmp_path / 'exists'
+    bag.mkdir()
+    r = subprocess.run([sys.executable, '-m', 'flexsat_ros.cli', 'record', '--bag', str(bag)],
+                       env=ros_environ, capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [f'flexsat record: error: bag directory already '
+                                             f'exists: {bag}']
+
+
+def test_disk_full_is_an_error(tmp_path, ros_environ):
+    """A file size limit (EFBIG, reported like ENOSPC): one line, exit 2, bag still readable."""
+    bag = tmp_path / 'full'
+    cmd = (f'ulimit -f 24; exec {sys.executable} -m flexsat_ros.nodes.recorder --bag {bag} '
+           '--flush-period 0.05')
+    proc = subprocess.Popen(['bash', '-c', cmd], env=ros_environ, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=2)  # it may fail already, or wait for messages
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGINT)     # closing adds every topic's schema: > 24 KiB
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 2, (out, err)
+    lines = [ln for ln in err.splitlines() if 'recorder: error' in ln]
+    assert len(lines) == 1 and 'disk full writing bag' in lines[0], err
+    list(read_bag(bag))                      # what is on disk is consistent
+
+
+def test_bad_run_params_file_is_an_error(tmp_path, ros_environ):
+    r = subprocess.run([sys.executable, '-m', 'flexsat_ros.nodes.recorder', '--bag',
+                        str(tmp_path / 'b'), '--run-params', str(tmp_path / 'missing.yaml')],
+                       env=ros_environ, capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2
+    assert 'recorder: error: run_params_file' in r.stderr and 'No such file' in r.stderr
+    assert not (tmp_path / 'b').exists()
+
+
+def test_leading_stamp_parsing():
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import WrenchStamped
+    from rclpy.serialization import serialize_message
+
+    msg = WrenchStamped()
+    msg.header.stamp = Time(sec=12, nanosec=345)
+    assert recorder.leading_stamp_ns(serialize_message(msg)) == 12_000_000_345
+    assert recorder.leading_stamp_ns(b'\x00\x01\x00\x00') is None
+    big_endian = b'\x00\x00\x00\x00' + (3).to_bytes(4, 'big') + (7).to_bytes(4, 'big')
+    assert recorder.leading_stamp_ns(big_endian) == 3_000_000_007
