@@ -137,6 +137,21 @@ def test_installed_flexsat_runs_from_install_tree(colcon_install, tmp_path):
         f'flexsat_ros imported from {origin}, not from the install tree {colcon_install}'
 
 
+def test_installed_nodes_fly_a_lockstep_run(colcon_install, procs, tmp_path):
+    """The three installed executables, started as `ros2 run flexsat_ros <node>` would, close the loop."""
+    env = dict(procs.env or os.environ)
+    env.update({k: v for k, v in ros_run_env(colcon_install).items()
+                if k in ('AMENT_PREFIX_PATH', 'PYTHONPATH')})
+    config = colcon_install / 'share' / PKG / 'config' / 'A1.yaml'
+    args = ['--ros-args', '--params-file', str(config)]
+    for node in ('reference', 'controller'):
+        procs.start([str(ros_run_resolve(PKG, node, env)), *args], name=node, env=env, cwd=tmp_path)
+    plant = procs.start([str(ros_run_resolve(PKG, 'plant', env)), *args, '-p', 'duration:=1.0'],
+                        name='plant', env=env, cwd=tmp_path)
+    assert plant.wait(timeout=60) == 0, plant.output()
+    assert 'run complete: cycles=100, timeouts=0' in plant.output(), plant.output()
+
+
 def test_pip_console_scripts_next_to_interpreter():
     if not list(importlib.metadata.distributions(name=PKG, path=site.getsitepackages())):
         pytest.skip('flexsat_ros is not pip-installed in this interpreter')
