@@ -33,13 +33,6 @@ class UsageError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
-def case_name(params_file: str | None) -> str:
-    """'A1' for config/A1.yaml; 'custom' without a params file."""
-    if not params_file:
-        return 'custom'
-    return os.path.splitext(os.path.basename(params_file))[0]
-
-
 def _add_param_options(p: argparse.ArgumentParser) -> None:
     p.add_argument('--params-file', help='ROS 2 parameter file, e.g. config/A1.yaml')
     p.add_argument('-p', dest='assignments', action='append', default=[], metavar='NAME:=VALUE',
@@ -59,7 +52,7 @@ def _cmd_sim(a) -> int:
         raise UsageError(f'simulation stopped: {exc}') from None
     tr = report.from_loop(result)
     m = report.metrics(tr)
-    case = case_name(a.params_file)
+    case = params.case_name(a.params_file)
     if a.plot:
         report.plot(tr, a.plot, title=f'flexsat sim {case}')
     if a.json:

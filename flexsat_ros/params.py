@@ -11,6 +11,7 @@ Names are unique across nodes, so ``-p gamma:=0.02`` means the same thing to ``f
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -256,3 +257,10 @@ def markdown_table() -> str:
         rows.append(f'| {p.node} | `{p.name}` | {p.symbol} | {p.unit} | {default} | {p.range_text()} | '
                     f'{"yes" if p.live else "no"} | {p.description} |')
     return '\n'.join(rows)
+
+
+def case_name(params_file: str | None) -> str:
+    """'A1' for config/A1.yaml; 'custom' without a params file."""
+    if not params_file:
+        return 'custom'
+    return os.path.splitext(os.path.basename(params_file))[0]

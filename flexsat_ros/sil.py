@@ -65,16 +65,19 @@ def parse_status(text: str) -> dict:
 class Progress:
     """Watches /diagnostics in this process (its own rclpy context) and prints one status line."""
 
-    def __init__(self, domain_id: int, stream):
+    def __init__(self, domain_id: int, stream, duration: float):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.context import Context
+        from rclpy.signals import SignalHandlerOptions
 
         self._rclpy = rclpy
         self.stream = stream
+        self.duration = duration
         self.context = Context()
         os.environ.update(ros_env(domain_id, base={}))
-        rclpy.init(context=self.context, args=[])
+        # Ctrl-C stays a KeyboardInterrupt for run_sil to stop the processes, not an rclpy shutdown.
+        rclpy.init(context=self.context, args=[], signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node('flexsat_sil', context=self.context,
                                       enable_rosout=False, start_parameter_services=False)
         self.last: dict = {}
@@ -86,18 +89,23 @@ class Progress:
         for status in msg.status:
             if status.name == 'flexsat plant':
                 self.last = {kv.key: kv.value for kv in status.values}
+                self._show()
 
-    def poll(self, duration: float) -> None:
+    def _show(self) -> None:
+        if self.stream is None:
+            return
+        line = (f'  t = {float(self.last.get("sim_time", 0)):8.2f} / {self.duration:g} s   '
+                f'real-time factor {float(self.last.get("real_time_factor", 0)):7.2f}   '
+                f'timeouts {self.last.get("timeouts", 0)}')
+        # One line rewritten in place on a terminal, one line per update in a log.
+        self.stream.write('\r' + line if self.stream.isatty() else line + '\n')
+        self.stream.flush()
+
+    def poll(self) -> None:
         self.executor.spin_once(timeout_sec=0.2)
-        if self.last and self.stream is not None:
-            sim = float(self.last.get('sim_time', 0))
-            self.stream.write(f'\r  t = {sim:8.2f} / {duration:g} s   real-time factor '
-                              f'{float(self.last.get("real_time_factor", 0)):7.2f}   '
-                              f'timeouts {self.last.get("timeouts", 0)}   ')
-            self.stream.flush()
 
     def close(self) -> None:
-        if self.stream is not None and self.last:
+        if self.stream is not None and self.last and self.stream.isatty():
             self.stream.write('\n')
         self.executor.shutdown()
         self.node.destroy_node()
@@ -128,9 +136,9 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
             procs.start_node('reference', node_args)
             procs.start_node('controller', node_args)
             plant = procs.start_node('plant', [*node_args, '-p', f'min_subscribers:={2 if record else 1}'])
-            watch = Progress(lease.domain_id, progress)
+            watch = Progress(lease.domain_id, progress, values['duration'])
             while plant.running:
-                watch.poll(values['duration'])
+                watch.poll()
                 for proc in procs.exited():
                     if proc is not plant:
                         raise SilError(f'{proc.name} exited with status {proc.returncode}: '
@@ -169,21 +177,28 @@ def add_arguments(p) -> None:
 
 def run(a) -> int:
     from . import bag_run, report
-    from .cli import UsageError, case_name
 
     assignments = list(a.assignments) + ([f'clock_mode:={a.mode}'] if a.mode else [])
     values = params.resolve(a.params_file, assignments)
-    case = case_name(a.params_file)
+    case = params.case_name(a.params_file)
     bag_dir = a.bag or default_bag_dir(case)
+    if os.path.exists(bag_dir):
+        print(f'flexsat sil: error: bag directory {bag_dir} exists; choose another with --bag',
+              file=sys.stderr)
+        return 2
     stream = None if a.json else sys.stderr
     if stream:
         print(f'flexsat sil: case {case}, {values["clock_mode"]}, N = {values["num_modes"]}, '
               f'{values["rate_hz"]:g} Hz, {values["duration"]:g} s; bag {bag_dir}', file=stream)
+    log_dir = tempfile.mkdtemp(prefix='flexsat_sil_')
+    if stream:
+        print(f'node logs in {log_dir}', file=stream)
     t0 = time.monotonic()
     try:
-        status = run_sil(values, bag_dir, progress=stream)
+        status = run_sil(values, bag_dir, progress=stream, log_dir=log_dir)
     except SilError as exc:
-        raise UsageError(str(exc)) from None
+        print(f'flexsat sil: error: {exc}', file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f'\nflexsat sil: interrupted; every process stopped, bag (partial) at {bag_dir}',
               file=sys.stderr)
@@ -198,6 +213,7 @@ def run(a) -> int:
                                             'torque_age_max_us') if k in status}
     if a.json:
         print(json.dumps({'case': case, 'mode': values['clock_mode'], **m, **run_keys, 'bag': bag_dir,
+                          'logs': status['logs'],
                           **({'plot': a.plot} if a.plot else {})}))
     else:
         print(f'flexsat sil: {status.get("cycles")} cycles in {time.monotonic() - t0:.1f} s '

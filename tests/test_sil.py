@@ -1,0 +1,105 @@
+"""`flexsat sil`: the node set as real processes, recorded, summarized like `flexsat sim`."""
+import json
+import re
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from flexsat_ros import bag, params
+from flexsat_ros.model.loop import num_samples
+from flexsat_ros.processes import ManagedProcess
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CLI = [sys.executable, '-m', 'flexsat_ros.cli']
+
+
+def run_cli(*args, timeout=180):
+    return subprocess.run([*CLI, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout,
+                          stdin=subprocess.DEVNULL)
+
+
+def processes_naming(text):
+    """Pids whose command line contains ``text`` (each run's nodes name its own params file)."""
+    out = subprocess.run(['pgrep', '-f', text], capture_output=True, text=True)
+    return [int(p) for p in out.stdout.split()]
+
+
+@pytest.fixture(scope='module')
+def lockstep_run(tmp_path_factory):
+    bag_dir = str(tmp_path_factory.mktemp('sil') / 'a1')
+    run = run_cli('sil', '--params-file', 'config/A1.yaml', '-p', 'duration:=3.0', '--bag', bag_dir,
+                  '--json')
+    assert run.returncode == 0, run.stderr[-3000:]
+    result = json.loads(run.stdout.strip().splitlines()[-1])
+    assert processes_naming(result['logs']) == [], 'flexsat sil left node processes running'
+    return result, bag_dir
+
+
+def test_sil_summary_equals_offline_sim(lockstep_run):
+    sil, _ = lockstep_run
+    sim = run_cli('sim', '--params-file', 'config/A1.yaml', '-p', 'duration:=3.0', '--json')
+    assert sim.returncode == 0, sim.stderr
+    sim = json.loads(sim.stdout)
+    for key in ('max_abs_torque', 'max_abs_tip_deflection', 'max_abs_tracking_error',
+                'max_abs_pitch_error', 'final_pitch', 'final_tip_deflection', 'ky_hat_final'):
+        assert sil[key] == pytest.approx(sim[key], rel=1e-9, abs=1e-15), key
+    assert sil['U_hat_final'] == pytest.approx(sim['U_hat_final'], rel=1e-9, abs=1e-15)
+    assert sil['cycles'] == 300 and sil['timeouts'] == 0 and sil['real_time_factor'] > 0
+
+
+def test_sil_bag_holds_every_published_message(lockstep_run):
+    sil, bag_dir = lockstep_run
+    assert sil['bag'] == bag_dir
+    values = params.resolve('config/A1.yaml', ['duration:=3.0'])
+    K = num_samples(values)
+    info = bag.bag_info(bag_dir)
+    counts = {name: t.message_count for name, t in info.topics.items()}
+    resends = sil['resends']
+    assert counts['/flexsat/measurement'] == K + resends
+    assert counts['/flexsat/torque'] == K
+    assert counts['/flexsat/controller_state'] == K
+    assert counts['/flexsat/truth'] == K + 1
+    assert counts['/clock'] == K + 1 + resends
+    # The reference publishes one sample ahead: t_0 .. t_(K+1).
+    assert counts['/flexsat/reference'] == K + 2
+    assert counts['/diagnostics'] >= 1 and counts['/rosout'] >= 1
+    assert info.complete
+
+
+def test_sil_refuses_an_existing_bag_directory(tmp_path):
+    run = run_cli('sil', '--params-file', 'config/A1.yaml', '-p', 'duration:=1.0', '--bag', str(tmp_path))
+    assert run.returncode == 2
+    assert 'exists' in run.stderr and 'Traceback' not in run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1
+
+
+def test_sil_bad_parameter_is_one_line(tmp_path):
+    run = run_cli('sil', '-p', 'gamma:=-1.0', '--bag', str(tmp_path / 'x'))
+    assert run.returncode == 2
+    assert run.stderr.strip() == ('flexsat sil: error: gamma: -1.0 is out of range; accepted: finite '
+                                  'number in (0, inf)')
+
+
+def test_sil_ctrl_c_stops_every_process_and_keeps_the_bag(tmp_path):
+    bag_dir = str(tmp_path / 'interrupted')
+    sil = ManagedProcess([*CLI, 'sil', '--params-file', 'config/A1.yaml', '--bag', bag_dir],
+                         cwd=REPO, log=tmp_path / 'sil.log').start()
+    try:
+        assert sil.wait_for_output('t =', timeout=60), sil.output()
+        time.sleep(1.0)
+        sil.send_signal(signal.SIGINT)
+        assert sil.wait(timeout=30) == 130, sil.output()
+    finally:
+        sil.stop()
+    assert 'interrupted' in sil.output()
+    logs = re.search(r'node logs in (\S+)', sil.output()).group(1)
+    assert processes_naming(logs) == [], 'node processes outlived an interrupted sil'
+    info = bag.bag_info(bag_dir)
+    assert info.complete, 'the recorder did not finalize the bag on Ctrl-C'
+    measured = info.topics['/flexsat/measurement'].message_count
+    assert 0 < measured < num_samples(params.defaults())
+    assert sum(1 for _ in bag.read_bag(bag_dir)) == info.message_count
