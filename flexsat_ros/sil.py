@@ -113,7 +113,7 @@ class Progress:
 
 
 def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.stderr,
-        log_dir: str | None = None) -> dict:
+            log_dir: str | None = None, case: str = '') -> dict:
     """Fly one run over ROS 2. Returns the plant's final counters plus 'bag', 'domain_id', 'logs'."""
     if record and os.path.exists(bag_dir):
         raise SilError(f'bag directory {bag_dir} exists; choose another with --bag')
@@ -130,7 +130,8 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
         try:
             if record:
                 rec = procs.start_node('recorder', [*node_args, '-p', f'bag:={bag_dir}',
-                                                    '-p', f'run_params_file:={run_file}'])
+                                                    '-p', f'run_params_file:={run_file}',
+                                                    '-p', f'run_case:={case}'])
                 if not rec.wait_for_output(RECORDER_READY, START_TIMEOUT):
                     raise SilError(f'recorder did not start: {_tail(rec.output())}')
             procs.start_node('reference', node_args)
@@ -195,7 +196,7 @@ def run(a) -> int:
         print(f'node logs in {log_dir}', file=stream)
     t0 = time.monotonic()
     try:
-        status = run_sil(values, bag_dir, progress=stream, log_dir=log_dir)
+        status = run_sil(values, bag_dir, progress=stream, log_dir=log_dir, case=case)
     except SilError as exc:
         print(f'flexsat sil: error: {exc}', file=sys.stderr)
         return 2
