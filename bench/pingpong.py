@@ -8,8 +8,8 @@ its pong callback.  After a warm-up it reports the round trip in microseconds (m
 mean), the loop period, the cost of the publish calls and the CPU time of each process.
 This is the fastest a lockstep plant/controller pair can step over ROS 2 on this machine.
 
-    python bench/pingpong.py                      # default mode, 2000 round trips
-    python bench/pingpong.py --mode events -n 5000
+    python bench/pingpong.py                      # default mode (node), 2000 round trips
+    python bench/pingpong.py --mode spin -n 5000
     python bench/pingpong.py --recorder --extra   # + a third process subscribed to everything,
                                                   #   + one extra message per step to it
     python bench/pingpong.py --sim-time           # ponger use_sim_time, pinger publishes /clock
@@ -19,11 +19,16 @@ The last line printed is JSON (one run: its result; several: ``{"runs": [...]}``
 Other benchmarks: ``from bench.pingpong import measure_round_trip``.
 
 Modes (how both nodes wait for and run callbacks):
-  spin       SingleThreadedExecutor, spin()/spin_until_future_complete()   (default)
+  spin       SingleThreadedExecutor, spin()/spin_until_future_complete()
   spin_once  loop of SingleThreadedExecutor.spin_once(timeout_sec=0.1)
   rclpy_spin_once  loop of rclpy.spin_once(node, timeout_sec=0.5) (global executor; adds and
              removes the node on every call)
-  events     rclpy.experimental.EventsExecutor
+  events     rclpy.experimental.EventsExecutor, always spun with a timeout
+             (spin_until_future_complete(f, timeout_sec))
+  node       (default) exactly the nodes' loop (flexsat_ros/nodes/spin.py run_node):
+             make_executor() (EventsExecutor; FLEXSAT_EXECUTOR=single: SingleThreadedExecutor)
+             and spin_once(timeout_sec=SPIN_TIMEOUT) while rclpy.ok(): the like-for-like
+             baseline of bench/sil_loop.py
   multi      MultiThreadedExecutor (2 threads)
   raw        as spin, with raw=True subscriptions and rclpy.serialization by hand
              (--raw does the same for any mode)
@@ -54,8 +59,8 @@ from flexsat_ros.processes import ProcessSet, claim_domain_id, ros_env  # noqa: 
 PING = 'bench/ping'
 PONG = 'bench/pong'
 EXTRA = 'bench/extra'
-MODES = ('spin', 'spin_once', 'rclpy_spin_once', 'events', 'multi', 'raw', 'waitset', 'thread')
-DEFAULT_MODE = 'spin'
+MODES = ('spin', 'spin_once', 'rclpy_spin_once', 'events', 'node', 'multi', 'raw', 'waitset', 'thread')
+DEFAULT_MODE = 'node'   # EventsExecutor spun as every flexsat node spins it (nodes/spin.py)
 EXTRA_JOINTS = ('pitch', 'p1', 'p2', 'p3', 'p4', 'tip', 'disturbance', 'u')  # ~ truth topic
 
 
@@ -174,6 +179,12 @@ def _spin_until(executor_kind, node, executor, future, timeout, *, waitset=None)
         deadline = time.monotonic() + timeout
         while not future.done() and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)
+    elif executor_kind == 'node':   # run_node's loop (flexsat_ros/nodes/spin.py)
+        import rclpy
+        from flexsat_ros.nodes.spin import SPIN_TIMEOUT
+        deadline = time.monotonic() + timeout
+        while rclpy.ok() and not future.done() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT)
     elif executor_kind == 'rclpy_spin_once':
         import rclpy
         deadline = time.monotonic() + timeout
@@ -253,6 +264,9 @@ def _make_executor(args, node):
     if args.mode == 'events':
         from rclpy.experimental import EventsExecutor
         executor = EventsExecutor()
+    elif args.mode == 'node':
+        from flexsat_ros.nodes.spin import make_executor
+        executor = make_executor()
     elif args.mode == 'multi':
         from rclpy.executors import MultiThreadedExecutor
         executor = MultiThreadedExecutor(num_threads=2)
@@ -273,6 +287,11 @@ def _serve_forever(args, node, executor):
         elif args.mode == 'spin_once':
             while True:
                 executor.spin_once(timeout_sec=0.1)
+        elif args.mode == 'node':
+            import rclpy
+            from flexsat_ros.nodes.spin import SPIN_TIMEOUT
+            while rclpy.ok():
+                executor.spin_once(timeout_sec=SPIN_TIMEOUT)
         elif args.mode == 'rclpy_spin_once':
             import rclpy
             while True:

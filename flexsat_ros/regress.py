@@ -11,8 +11,9 @@ reference v(t_k), /clock = t_k and the recorded measurement, wait for the torque
 
 Prints the largest deviation |u - u_recorded| (absolute, and relative to the largest recorded
 |u|) and where it occurs. Exit status: 0 if the relative deviation is within ``--tolerance``
-(default 1e-12; an unchanged controller gives exactly 0), 1 above it, 2 for bad input (missing or corrupt
-bag, no loop topics, bad parameter), 3 if the controller failed to start or stopped answering.
+(default 1e-12; an unchanged controller gives exactly 0; gamma 0.01 -> 0.001 gives ~2e-10 on the
+3 s A1 run, lam 100 -> 99 gives 1e-2), 1 above it, 2 for bad input (missing or corrupt bag, no
+loop topics, bad parameter), 3 if the controller failed to start or stopped answering.
 Run-time parameter changes recorded on /parameter_events are not replayed.
 """
 from __future__ import annotations
@@ -153,11 +154,15 @@ def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float):
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
+    from .nodes.recorder import use_fastdds_profile
+
     saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
-                                            'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS')}
+                                            'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS',
+                                            'FASTRTPS_DEFAULT_PROFILES_FILE')}
     os.environ.update(ros_env(domain_id, base={}))
     for k in ('ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS'):
         os.environ.pop(k, None)
+    use_fastdds_profile()   # announce every 0.2 s: the controller hears us at once
     ctx = Context()
     rclpy.init(context=ctx, args=[], domain_id=domain_id)
     node = executor = None

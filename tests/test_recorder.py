@@ -17,6 +17,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,10 +72,31 @@ def parse_status(text: str) -> dict:
     return out
 
 
-def record_run(procs: ProcessSet, tmp: Path, *, duration: float = 3.0, assignments=(),
-               recorder_args=(), stop: str = 'int', kill_after: float = 1.5,
-               name: str = 'run') -> RunRecord:
-    """Fly one lockstep run with the recorder started first; stop it with SIGINT (or 'kill')."""
+def record_run(procs: ProcessSet, tmp: Path, *, retry: bool = True, name: str = 'run',
+               **kwargs) -> RunRecord:
+    """Fly one lockstep run with the recorder started first; stop it with SIGINT (or 'kill').
+
+    The bag must hold every sample. Rarely, on a heavily loaded machine, the middleware loses a
+    stretch of samples to the recorder (a loop publisher's KEEP_LAST 10 history is overwritten
+    before DDS can repair; the recorder reports it as 'lost'): then the run is flown once more,
+    with a warning, since such a loss is not what the callers test.
+    """
+    try:
+        return _record_run(procs, tmp, name=name, **kwargs)
+    except IncompleteRecording as exc:
+        if not retry:
+            raise
+        warnings.warn(f'recorded run incomplete, flying it again: {exc}')
+        return _record_run(procs, tmp, name=f'{name}_again', **kwargs)
+
+
+class IncompleteRecording(AssertionError):
+    pass
+
+
+def _record_run(procs: ProcessSet, tmp: Path, *, duration: float = 3.0, assignments=(),
+                recorder_args=(), stop: str = 'int', kill_after: float = 1.5,
+                name: str = 'run') -> RunRecord:
     values = params.resolve(A1, [f'duration:={duration}', *assignments])
     rp = write_run_params(tmp / f'{name}_params.yaml', values)
     bag = tmp / name
@@ -95,7 +117,23 @@ def record_run(procs: ProcessSet, tmp: Path, *, duration: float = 3.0, assignmen
         rec.kill()
     else:
         rec.stop()
-    return RunRecord(bag, rp, values, status, rec.output(), rec.returncode)
+    run = RunRecord(bag, rp, values, status, rec.output(), rec.returncode)
+    missing = missing_samples(run)
+    if missing:
+        raise IncompleteRecording(f'bag {bag} lacks samples {missing}; plant: {status}; '
+                                  f'recorder:\n{run.recorder_output[-2000:]}')
+    return run
+
+
+def missing_samples(run: RunRecord) -> dict:
+    """{topic: (distinct stamps in the bag, expected)} where the bag lacks lockstep samples."""
+    K = run.status['cycles']
+    stamps = collections.defaultdict(set)
+    for msg in read_bag(run.bag, LOOP):
+        stamps[msg.topic].add(msg.publish_time_ns)
+    expected = {'/flexsat/measurement': K, '/flexsat/torque': K, '/flexsat/controller_state': K,
+                '/flexsat/truth': K + 1, '/clock': K + 1, '/flexsat/reference': K + 2}
+    return {t: (len(stamps[t]), n) for t, n in expected.items() if len(stamps[t]) != n}
 
 
 @pytest.fixture(scope='module')
@@ -230,9 +268,9 @@ def test_sigint_finalizes(recorded):
 
 def test_sigkill_loses_at_most_the_last_flush_period(procs, tmp_path):
     """SIGKILL 1.5 s after the run (flush period 1 s): read_bag still has every message; split
-    files (0.3 s each) are all read; rosbags refuses the footerless last file, we do not."""
+    files (0.05 s each) are all read; rosbags refuses the footerless last file, we do not."""
     run = record_run(procs, tmp_path, duration=2.0, stop='kill', kill_after=1.5,
-                     recorder_args=['--max-bag-duration', '0.3'])
+                     recorder_args=['--max-bag-duration', '0.05'])
     assert run.recorder_rc == -signal.SIGKILL
     info = bag_info(run.bag)
     assert not info.complete and len(info.files) >= 2
@@ -244,6 +282,56 @@ def test_sigkill_loses_at_most_the_last_flush_period(procs, tmp_path):
     assert 0 < meta['message_count'] <= sum(counts.values())
     tr, values = bag_run.load(run.bag)             # a killed run still loads
     assert len(tr.u) == run.status['cycles'] and values['duration'] == 2.0
+    from rosbags.highlevel import AnyReader
+    with pytest.raises(Exception):
+        with AnyReader([run.bag]) as reader:
+            for _ in reader.messages():
+                pass
+
+
+FLOOD = '''
+import sys, time, rclpy
+from rclpy.duration import Duration
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from flexsat_ros.nodes.recorder import use_fastdds_profile
+use_fastdds_profile(heartbeat_period=0.01)   # the final heartbeats tell the reader what is gone
+rclpy.init()
+node = rclpy.create_node('flood')
+pub = node.create_publisher(JointState, '/flexsat/truth',
+                            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+while pub.get_subscription_count() < 1:
+    time.sleep(0.01)
+time.sleep(0.5)
+msg = JointState(name=['a'] * 8, position=[0.1] * 8, velocity=[0.1] * 8, effort=[0.1] * 8)
+for i in range(int(sys.argv[1])):
+    msg.header.stamp.nanosec = i
+    pub.publish(msg)
+pub.wait_for_all_acked(Duration(seconds=10))
+'''
+
+
+def test_lost_messages_are_reported(procs, tmp_path):
+    """A reliable publisher with history depth 1 floods the recorder: what the middleware could
+    not deliver is reported as lost (summary, bag metadata); recorded + lost = sent (the
+    publisher waits until the recorder has acknowledged: then it knows what it lost)."""
+    sent = 30000
+    bag = tmp_path / 'flood'
+    rec = procs.start_node('recorder', ['--bag', str(bag), '--topics', '/flexsat/truth'])
+    assert rec.wait_for_output('recording', 15)
+    pub = procs.start([sys.executable, '-c', FLOOD, str(sent)], name='flood')
+    assert pub.wait(60) == 0, pub.output()
+    rec.stop()
+    assert rec.returncode == 0, rec.output()
+    recorded = bag_info(bag).topics['/flexsat/truth'].message_count
+    match = re.search(r'/flexsat/truth\s+(\d+)(?:\s+\((\d+) lost\))?$', rec.output(), re.M)
+    assert match and int(match.group(1)) == recorded, rec.output()
+    lost = int(match.group(2) or 0)
+    print(f'flood of {sent}: recorded {recorded}, lost {lost}')
+    assert recorded + lost == sent
+    if lost:
+        meta_lost = yaml.safe_load(bag_run.bag_metadata(bag)['custom_data'][recorder.LOST_KEY])
+        assert meta_lost == {'/flexsat/truth': lost}
 
 
 def test_existing_bag_directory_is_an_error(tmp_path, ros_environ):

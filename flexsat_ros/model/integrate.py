@@ -86,6 +86,17 @@ class PlantIntegrator:
         R[N + 3, N + 2:2 * N + 2] = sc.Cpp @ w[1:]
         self._R = R
         self._J1, self._Om, self._N = sp.J1, sp.Omega, N
+        # Work buffers and fixed views into them, so a substep allocates nothing and slices nothing
+        # (the arithmetic is the same, operation for operation, as the plain version in _g/advance).
+        self._xa = np.zeros(n_X)
+        self._r = np.zeros(N + 4)
+        self._corr = np.zeros(n_X)
+        buf = self._buf
+        self._ones = np.ones(n_X)
+        self._Mp = self._r[:N]
+        self._views = (buf[:2 * N + 3], buf[1:N + 1], buf[N + 2:2 * N + 2],
+                       self._xa[:2 * N + 3], self._xa[1:N + 1], self._xa[N + 2:2 * N + 2],
+                       buf[n_X + 4:], self._dbuf[2:])
 
     def _g(self, X: np.ndarray, u: float) -> tuple[float, float, float]:
         """The nonlinear generalized force of eq. (2) beyond the linear model (13), as
@@ -113,33 +124,57 @@ class PlantIntegrator:
         N = self._N
         return np.concatenate(((g_psi,), beta * (self.sc.Mpp @ X[1:N + 1]) + gm * self.sc.m_psip))
 
+    def _g_fast(self, X, x, p, pd, u):
+        """_g on preallocated views (x = X[:2N+3], p and pd its p and p_dot parts), operation for operation
+        the same arithmetic; ndarray.dot calls the same BLAS routines as @ with less overhead."""
+        N = self._N
+        r = self._r
+        self._R.dot(x, r)
+        Mp = self._Mp
+        s = float(Mp.dot(p))
+        pMpd = float(Mp.dot(pd))
+        mp, mwp, kwp, cwpd = r[N:].tolist()
+        psi, psid, d = X.item(0), X.item(N + 1), X.item(2 * N + 2)
+        Om = self._Om
+        Om2 = Om * Om
+        s2, c2, s1 = math.sin(2.0 * psi), math.cos(2.0 * psi), math.sin(psi)
+        h_psi = -3.0 * Om2 * s2 * (self._J1 - 0.5 * s) - 2.0 * (psid + Om) * pMpd - 3.0 * Om2 * c2 * mp
+        beta = psid * psid + 2.0 * Om * psid + 3.0 * Om2 * s1 * s1
+        gm = -1.5 * Om2 * s2
+        wF = self._w0 * (u + d + h_psi) + gm * self._wp_m + beta * mwp - kwp - cwpd
+        return h_psi - s / (1.0 + s * self._w0) * wF, gm, beta
+
     def advance(self, X: np.ndarray, u: float, w: float = 0.0) -> np.ndarray:
         """State one period later, u and w held. Raises NonFiniteError instead of integrating NaN/inf."""
         if not (math.isfinite(u) and math.isfinite(w)):
             raise NonFiniteError(f'non-finite input to the plant: u={u!r}, w={w!r}')
-        # A sum is finite only if every element is (NaN and inf propagate).
-        if not math.isfinite(float(X.sum())):
+        # A sum is finite only if every element is (NaN and inf propagate); X . 1 is the cheapest sum.
+        ones = self._ones
+        if not math.isfinite(X.dot(ones)):
             raise NonFiniteError('non-finite plant state')
-        n_X, N, buf, dbuf = self._n_X, self._N, self._buf, self._dbuf
+        n_X, buf, dbuf, xa, corr = self._n_X, self._buf, self._dbuf, self._xa, self._corr
+        bx, bp, bpd, ax, ap, apd, bbeta, dbeta = self._views
+        W, V, g, multiply = self._W, self._V, self._g_fast, np.multiply
         buf[:n_X] = X
         buf[n_X] = u
         buf[n_X + 1] = w
         for _ in range(self.substeps):
-            g_psi, gm, beta = self._g(buf, u)
+            g_psi, gm, beta = g(buf, bx, bp, bpd, u)
             buf[n_X + 2] = g_psi
             buf[n_X + 3] = gm
-            np.multiply(buf[1:N + 1], beta, out=buf[n_X + 4:])
-            Xa = self._W @ buf
-            g_psi1, gm1, beta1 = self._g(Xa, u)
+            multiply(bp, beta, out=bbeta)
+            W.dot(buf, xa)
+            g_psi1, gm1, beta1 = g(xa, ax, ap, apd, u)
             dbuf[0] = g_psi1 - g_psi
             dbuf[1] = gm1 - gm
-            np.multiply(Xa[1:N + 1], beta1, out=dbuf[2:])
-            dbuf[2:] -= buf[n_X + 4:]
-            Xa += self._V @ dbuf
-            buf[:n_X] = Xa
-        if not math.isfinite(float(Xa.sum())):
+            multiply(ap, beta1, out=dbeta)
+            dbeta -= bbeta
+            V.dot(dbuf, corr)
+            xa += corr
+            buf[:n_X] = xa
+        if not math.isfinite(xa.dot(ones)):
             raise NonFiniteError('the plant state became non-finite (diverged)')
-        return Xa
+        return xa.copy()
 
 
 def initial_state(sc: Spacecraft, psi0: float = 0.0) -> np.ndarray:

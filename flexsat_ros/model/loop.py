@@ -85,24 +85,28 @@ def simulate(values: dict) -> LoopResult:
     gen = make_generator(values)
     law = make_law(values)
     K = num_samples(values)
-    n_X = plant.X.size
-    X = np.empty((K + 1, n_X))
-    v = np.empty((K + 1, 3))
-    u = np.empty(K)
-    e = np.empty(K)
-    ky = np.empty(K)
-    U = np.empty((K, 3))
-    sat = np.zeros(K, dtype=bool)
+    N = plant.sc.N
+    X = np.empty((K + 1, plant.X.size))
+    # Per-sample scalars and v are collected in lists and converted once at the end: the same numbers as
+    # filling arrays element by element, at a fraction of the per-sample cost. (v is never modified in
+    # place: each advance makes a new array, so keeping the references is safe.)
+    v = [None] * (K + 1)
+    u, e, ky, U, sat = [0.0] * K, [0.0] * K, [0.0] * K, [None] * K, [False] * K
+    step, advance_to, control = plant.step, gen.advance_to, law.step
+    T_ns = plant.T_ns
     for k in range(K):
-        t_ns = plant.t_ns
-        X[k] = plant.X
-        v[k] = gen.advance_to(t_ns)
-        psi, psi_dot = plant.measurement()
-        out = law.step(t_ns, psi, psi_dot, v[k])
+        t_ns = k * T_ns                          # plant.t_ns
+        Xk = plant.X
+        X[k] = Xk
+        vk = v[k] = advance_to(t_ns)
+        out = control(t_ns, Xk.item(0), Xk.item(N + 1), vk)   # plant.measurement()
         u[k], e[k], ky[k], U[k], sat[k] = out.u, out.e, out.ky_hat, out.U_hat, out.saturated
-        plant.step(out.u)
+        step(out.u)
     X[K] = plant.X
     v[K] = gen.advance_to(plant.t_ns)
+    v = np.array(v)
+    U = np.array(U, dtype=float).reshape(K, 3)
     t = np.arange(K + 1) * (plant.T_ns * 1e-9)
-    tip = X[:, 1:plant.sc.N + 1] @ plant.sc.tip
-    return LoopResult(t, X, v, u, e, ky, U, sat, tip, plant.sc.N, dict(values))
+    tip = X[:, 1:N + 1] @ plant.sc.tip
+    return LoopResult(t, X, v, np.array(u, dtype=float), np.array(e, dtype=float), np.array(ky, dtype=float),
+                      U, np.array(sat, dtype=bool), tip, N, dict(values))

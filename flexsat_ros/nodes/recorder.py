@@ -11,9 +11,10 @@ every flexsat topic of :mod:`flexsat_ros.messages` plus /clock, /diagnostics, /p
 /rosout; ``topics`` lists others (``name`` or ``name:pkg/msg/Type``; an unknown type is taken from
 the graph once a publisher appears).
 
-Per message: log time = receive time (wall clock ns, the middleware's reception timestamp),
-publish time = the message's leading builtin_interfaces/Time (every recorded type starts with a
-stamp; read from the CDR bytes after the 4-byte encapsulation header), else the receive time.
+Per message: log time = receive time (wall clock ns, the middleware's reception timestamp, so a
+recorder busy for a moment does not shift it); publish time = the message's leading
+builtin_interfaces/Time (every recorded type starts with a stamp; read from the CDR bytes after
+the 4-byte encapsulation header), else the receive time.
 A topic enters the bag with its first message, with the QoS its publishers offer (what ``ros2 bag``
 records); topics that never got a message are added, with their publishers' QoS if any, at the end.
 
@@ -21,9 +22,13 @@ Start gate (``start_gate``, on by default): the lockstep plant starts when it ha
 ``min_subscribers`` measurement subscribers, but it cannot know whether this recorder has matched
 the *other* publishers (reference, torque, truth, controller state, clock); whatever they send
 before that is lost to the bag. So the measurement subscription is created only once every other
-recorded loop topic has a matched publisher (plus ``GATE_SETTLE``), or after
+recorded loop topic has a matched publisher, plus ``GATE_SETTLE`` for the publishers' side of
+the match (which this node cannot observe), or after
 ``start_gate_timeout`` with a warning naming the unmatched topics. The plant then cannot start
 before the recorder hears the whole loop.
+
+Under Fast DDS (and no profile file of the user's) the recorder re-announces its participant
+every 0.2 s instead of 3 s, so nodes started after it are heard at once (see use_fastdds_profile).
 
 The open chunk is flushed every ``flush_period`` seconds, so SIGKILL loses at most that much.
 SIGINT/SIGTERM: messages already received are drained, the bag is finalized, its path and
@@ -46,9 +51,11 @@ import time
 
 import rclpy
 import rclpy.executors
+import yaml
 import rclpy.utilities
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -60,6 +67,7 @@ from .. import messages as m
 RUN_PARAMS_KEY = 'flexsat_ros/run_params'   # custom_data: the run's params YAML text
 RUN_CASE_KEY = 'flexsat_ros/case'           # custom_data: case name (A1, ...) if given
 RECORDER_KEY = 'flexsat_ros/recorder'       # custom_data: who recorded, when
+LOST_KEY = 'flexsat_ros/lost_messages'      # custom_data: {topic: count} the middleware reported
 
 #: Recorded by default: topic -> type name.
 DEFAULT_TOPICS = {
@@ -76,9 +84,76 @@ DEFAULT_TOPICS = {
 
 #: Loop topics the start gate waits for (those of them that are recorded).
 GATE_TOPICS = (m.REFERENCE, m.TORQUE, m.TRUTH, m.CONTROLLER_STATE, m.CLOCK)
-GATE_SETTLE = 0.1    # s after the last gate topic matched before subscribing to the measurement
-DRAIN_IDLE = 0.1     # s without a new message that ends the drain after a stop signal
-DRAIN_MAX = 2.0      # s at most spent draining
+#: s after the last gate topic matched before subscribing to the measurement: we see a writer
+#: before its node has necessarily seen our reader (the other half of the match); that node then
+#: hears of us within our announcement period (0.2 s) and the endpoint exchange that follows.
+GATE_SETTLE = 0.5
+DRAIN_BATCH = 1000   # messages a callback takes from its subscription before yielding
+BATCH_PAUSE = 0.002  # s the main loop pauses after a pass that recorded messages
+DRAIN_IDLE = 0.2     # s without a new message that ends the drain after a stop signal
+DRAIN_MAX = 20.0     # s at most spent draining (a second SIGINT/SIGTERM ends it at once)
+ANNOUNCE_PERIOD = 0.2   # s: this participant re-announces itself this often (Fast DDS: 3 s)
+
+_FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <participant profile_name="flexsat_participant" is_default_profile="true">
+    <rtps>
+      <builtin>
+        <discovery_config>
+          <leaseAnnouncement><sec>0</sec><nanosec>{announce_ns}</nanosec></leaseAnnouncement>
+        </discovery_config>
+      </builtin>
+    </rtps>
+  </participant>{writer}
+</profiles>
+"""
+_FASTDDS_WRITER = """
+  <data_writer profile_name="flexsat_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>{heartbeat_ns}</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>"""
+
+
+def use_fastdds_profile(announce_period: float = ANNOUNCE_PERIOD,
+                        heartbeat_period: float | None = None) -> str | None:
+    """Tune this process's Fast DDS participant; call before rclpy.init.
+
+    Fast DDS re-announces a participant every 3 s; a participant started alongside others often
+    misses their initial announcements and then learns of them only at its next announcement
+    (measured: the lockstep plant waited 2.3-3.1 s for this recorder; with 0.2 s, 0.1-0.35 s).
+    ``heartbeat_period`` (optional) makes reliable writers heartbeat that often, so waiting for
+    acknowledgements takes milliseconds instead of up to 3 s. Only for rmw_fastrtps and only
+    when the user has no profile file of their own. Returns the profile path (or None).
+    """
+    rmw = os.environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    if not rmw.startswith('rmw_fastrtps') or any(
+            os.environ.get(k) for k in ('FASTRTPS_DEFAULT_PROFILES_FILE',
+                                        'FASTDDS_DEFAULT_PROFILES_FILE')):
+        return None
+    import hashlib
+    import tempfile
+    writer = '' if heartbeat_period is None else _FASTDDS_WRITER.format(
+        heartbeat_ns=int(heartbeat_period * 1e9))
+    text = _FASTDDS_PROFILE.format(announce_ns=int(announce_period * 1e9), writer=writer)
+    # One file per distinct profile, shared and kept (a killed process leaves nothing behind).
+    path = os.path.join(tempfile.gettempdir(), 'flexsat_fastdds_'
+                        + hashlib.sha256(text.encode()).hexdigest()[:16] + '.xml')
+    try:
+        with open(path, encoding='utf-8') as f:
+            current = f.read()
+    except OSError:
+        current = None
+    if current != text:
+        tmp = f'{path}.{os.getpid()}.tmp'
+        try:
+            with open(tmp, 'w', encoding='utf-8') as f:
+                f.write(text)
+            os.replace(tmp, path)
+        except OSError:
+            return None
+    os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = path
+    return path
 
 
 class StartupError(Exception):
@@ -118,6 +193,10 @@ class RunBagWriter(bagmod.BagWriter):
     def __init__(self, bag_dir, *, custom_data: dict[str, str] | None = None, **kwargs):
         self._custom_data = {str(k): str(v) for k, v in (custom_data or {}).items()}
         super().__init__(bag_dir, **kwargs)
+
+    def set_custom_data(self, key: str, value: str) -> None:
+        """Change one entry; it reaches the files with the next metadata write."""
+        self._custom_data[str(key)] = str(value)
 
     def _metadata(self) -> dict:
         meta = super()._metadata()
@@ -236,6 +315,7 @@ class RecorderNode(Node):
         self.received = 0
         self.closed = False
         self.subs: dict[str, object] = {}
+        self.lost: dict[str, int] = {}
         try:
             self.writer = make_writer(self.bag_dir, custom, compression=v['compression'],
                                       chunk_size=v['chunk_size'], max_bag_size=v['max_bag_size'],
@@ -289,7 +369,24 @@ class RecorderNode(Node):
         if name == '/rosout':   # its publishers keep recent logs for late joiners: take them
             qos = QoSProfile(history=qos.history, depth=qos.depth, reliability=qos.reliability,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.subs[name] = self.create_subscription(cls, name, self._callback(name), qos, raw=True)
+        self.subs[name] = self.create_subscription(
+            cls, name, self._callback(name, cls), qos, raw=True,
+            event_callbacks=SubscriptionEventCallbacks(message_lost=self._lost_callback(name)))
+
+    def _lost_callback(self, topic: str):
+        """The middleware says samples never reached us (e.g. overwritten in a publisher's
+        history before they could be repaired): count, warn once per topic, note in the bag."""
+        def on_lost(info):
+            first = topic not in self.lost
+            total = int(getattr(info, 'total_count', 0) or 0)
+            self.lost[topic] = max(total, self.lost.get(topic, 0)
+                                   + int(getattr(info, 'total_count_change', 0) or 0))
+            if first:
+                self.get_logger().warning(f'{topic}: the middleware reports message(s) lost '
+                                          '(counted in the summary and the bag metadata)')
+            if hasattr(self.writer, 'set_custom_data'):
+                self.writer.set_custom_data(LOST_KEY, yaml.safe_dump(self.lost, sort_keys=True))
+        return on_lost
 
     def check_gate(self) -> None:
         """Subscribe to the measurement once the other loop topics have matched publishers."""
@@ -313,10 +410,13 @@ class RecorderNode(Node):
         self._subscribe(self._gate_topic, self.types[self._gate_topic])
         self.get_logger().info(f'loop publishers matched: recording {self._gate_topic}')
 
-    def _callback(self, topic: str):
+    def _callback(self, topic: str, cls):
+        """The subscription callback: record the message, then take and record every further
+        message already waiting on this subscription (one executor pass per burst instead of one
+        per message: ~2.5 us instead of ~85 us of executor overhead per message, measured)."""
         writer, counts = self.writer, self.counts
 
-        def on_message(data, info):
+        def record(data, info):
             recv = info.get('received_timestamp') or time.time_ns()
             if topic not in self._in_bag:
                 self._add_to_bag(topic)
@@ -324,6 +424,16 @@ class RecorderNode(Node):
             writer.write(topic, data, recv, recv if pub is None else pub)
             counts[topic] += 1
             self.received += 1
+
+        def on_message(data, info):
+            record(data, info)
+            handle = self.subs[topic].handle
+            for _ in range(DRAIN_BATCH):
+                with handle:
+                    taken = handle.take_message(cls, True)
+                if taken is None:
+                    break
+                record(*taken)
         return on_message
 
     def _offered_qos(self, topic: str) -> str:
@@ -370,7 +480,8 @@ class RecorderNode(Node):
                  f'{len(self.writer.files)} file(s))']
         width = max((len(t) for t in self.counts), default=0)
         for topic in sorted(self.counts):
-            lines.append(f'  {topic:<{width}}  {self.counts[topic]}')
+            lost = f'  ({self.lost[topic]} lost)' if topic in self.lost else ''
+            lines.append(f'  {topic:<{width}}  {self.counts[topic]}{lost}')
         for topic in self._pending_types:
             lines.append(f'  {topic:<{width}}  (never published: not recorded)')
         return '\n'.join(lines)
@@ -404,21 +515,29 @@ def main(args=None):
         stop['signals'] += 1
         if stop['signals'] > 1:        # a second signal: stop draining, finalize now
             raise KeyboardInterrupt
+    use_fastdds_profile()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     node = executor = None
     status = 0
     try:
-        node = RecorderNode(parameter_overrides=_params_from_options(opts))
+        # Not the EventsExecutor of the loop nodes: it gives raw messages without message info,
+        # so no reception time; the callbacks drain their subscription, which costs less anyway.
         executor = rclpy.executors.SingleThreadedExecutor()
+        node = RecorderNode(parameter_overrides=_params_from_options(opts))
         executor.add_node(node)
         print(f'recording {len(node.types) + len(node._pending_types)} topics to {node.bag_dir}',
               flush=True)
         period = node.values['flush_period']
         next_flush = time.monotonic() + period
         while not stop['signals'] and rclpy.ok():
+            before = node.received
             executor.spin_once(timeout_sec=min(0.1 if node._gate is None else 0.02, period))
             node.check_gate()
+            if node.received != before:
+                # Busy: let messages gather (their times are the middleware's), so that one
+                # executor pass takes many; the subscriptions' depth holds far more than this.
+                time.sleep(BATCH_PAUSE)
             now = time.monotonic()
             if now >= next_flush:
                 node.writer.flush()

@@ -11,13 +11,16 @@ messages for repair and, every ``FAST_WINDOW`` messages, waits until every subsc
 acknowledged them. DDS acknowledges receipt, not processing: a subscriber whose own history is
 shorter than its backlog can still drop (to drive a lockstep controller, `flexsat regress` waits
 for each answer). Under Fast DDS (and no profile file of the user's) this process's writers
-heartbeat every 10 ms, so acknowledgements arrive in milliseconds. ``clock``: publish /clock from the recorded stamps (the messages' publish
-times, which the recorder takes from their header stamps) instead of replaying the recorded /clock:
-before each sim-time message whose stamp is later than the last clock published.
+heartbeat every 10 ms, so acknowledgements arrive in milliseconds, and the participant announces
+itself every 0.2 s (see recorder.use_fastdds_profile).
+
+``clock``: publish /clock from the recorded stamps (the messages' publish times, which the
+recorder takes from their header stamps) instead of replaying the recorded /clock: one tick
+before each sim-time message whose stamp is later than the last tick.
 
 QoS per topic from the bag's metadata.yaml (the publishers' offered profiles): reliable unless a
 publisher was best effort, transient local only if all were, finite deadline/lifespan kept,
-history keep last with depth max(recorded, 10). ``topics`` selects (default: every topic in the
+history keep last with depth max(recorded, 100). ``topics`` selects (default: every topic in the
 bag), ``remap`` renames on output, ``start_offset`` skips the first seconds of the bag, ``loop``
 repeats until interrupted. A bag the recorder could not finish is replayed up to its last complete
 chunk, with a warning. A missing or corrupt bag, an unknown topic or an uninstalled type: one line
@@ -45,44 +48,16 @@ from rclpy.signals import SignalHandlerOptions
 
 from .. import bag as bagmod
 from .. import messages as m
-from .recorder import StartupError, message_class
+from .recorder import StartupError, message_class, use_fastdds_profile
 
 #: Topics whose stamps are wall time, never sim time (not used for a generated /clock).
 WALL_STAMPED = ('/rosout', '/parameter_events', m.DIAGNOSTICS)
-MIN_DEPTH = 10
+MIN_DEPTH = 100      # writer history at least: DDS can repair a sample while it is kept
 FAST_DEPTH = 1000    # fast mode: writer history, so DDS can repair anything in flight
 FAST_WINDOW = 500    # fast mode: messages per topic between waits for every acknowledgement
 ACK_TIMEOUT = 5.0    # s for subscribers to acknowledge a window (and at the end)
-HEARTBEAT_NS = 10_000_000   # Fast DDS writer heartbeat period we ask for (default 3 s)
+HEARTBEAT_PERIOD = 0.01   # s: Fast DDS writer heartbeat period we ask for (default 3 s)
 
-_FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <data_writer profile_name="flexsat_replay_writer" is_default_profile="true">
-    <times>
-      <heartbeatPeriod><sec>0</sec><nanosec>{ns}</nanosec></heartbeatPeriod>
-    </times>
-  </data_writer>
-</profiles>
-"""
-
-
-def use_fast_heartbeats() -> str | None:
-    """Fast DDS only, and only if no profile file is configured: make this process's writers
-    heartbeat every HEARTBEAT_NS, so waiting for acknowledgements takes milliseconds, not the
-    default 3 s heartbeat period. Must run before rclpy.init. Returns the profile path."""
-    rmw = os.environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    if not rmw.startswith('rmw_fastrtps') or any(
-            os.environ.get(k) for k in ('FASTRTPS_DEFAULT_PROFILES_FILE',
-                                        'FASTDDS_DEFAULT_PROFILES_FILE')):
-        return None
-    import atexit
-    import tempfile
-    fd, path = tempfile.mkstemp(prefix='flexsat_replay_', suffix='.xml')
-    with os.fdopen(fd, 'w') as f:
-        f.write(_FASTDDS_PROFILE.format(ns=HEARTBEAT_NS))
-    os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = path
-    atexit.register(lambda: os.path.exists(path) and os.unlink(path))
-    return path
 _INFINITE_S = 9223372036
 
 
@@ -124,7 +99,8 @@ PARAMETERS = {
                                        'longest wait for subscribers [s] (then start anyway)',
                                        float_range=(0.0, 3600.0))),
     'delay': (0.5, _descriptor('delay', _T.PARAMETER_DOUBLE,
-                               'pause after the publishers are created, for discovery [s]',
+                               'pause before the first message, after waiting for subscribers: '
+                               'their side of the match may complete later than ours [s]',
                                float_range=(0.0, 3600.0))),
 }
 
@@ -222,8 +198,9 @@ class Playlist:
         if not self.messages:
             raise StartupError(f'no messages to replay in {bag_dir}'
                                + ('' if self.info.complete else ' (bag incomplete)'))
-        if start_offset > 0:
-            first = min(msg.log_time_ns for msg in self.messages)
+        if start_offset > 0:   # from the start of the bag (all topics), as ros2 bag play
+            first = min([msg.log_time_ns for msg in self.messages[:1]]
+                        + ([self.info.start_ns] if self.info.message_count else []))
             cut = first + int(round(start_offset * 1e9))
             self.messages = [msg for msg in self.messages if msg.log_time_ns >= cut]
             if not self.messages:
@@ -269,8 +246,11 @@ class ReplayNode(Node):
         if self.clock_from_stamps:
             from rosgraph_msgs.msg import Clock
             self._clock_msg = Clock()
-            self.pub_clock = self.create_publisher(Clock, m.CLOCK, qos_from_offered(
-                qos.get(m.CLOCK, [{'reliability': 'reliable', 'durability': 'volatile'}])))
+            profile = qos_from_offered(
+                qos.get(m.CLOCK, [{'reliability': 'reliable', 'durability': 'volatile'}]))
+            if v['fast']:
+                profile.depth = max(profile.depth, FAST_DEPTH)
+            self.pub_clock = self.create_publisher(Clock, m.CLOCK, profile)
 
     def all_publishers(self):
         return list(self.pubs.values()) + ([self.pub_clock] if self.pub_clock else [])
@@ -350,7 +330,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                     help='wait until every topic has N subscribers before starting')
     ap.add_argument('--wait-timeout', type=float, metavar='S',
                     help='longest wait for subscribers (default 10 s)')
-    ap.add_argument('--delay', type=float, metavar='S', help='pause before the first message')
+    ap.add_argument('--delay', type=float, metavar='S',
+                    help='pause before the first message (default 0.5 s), after the wait for '
+                         'subscribers')
     return ap
 
 
@@ -381,7 +363,7 @@ def main(args=None):
     prog = args[0] if args else 'replay'
     prog = prog if ' ' in prog else os.path.basename(prog).removesuffix('.py')
     opts = build_parser(prog).parse_args(rclpy.utilities.remove_ros_args(args)[1:])
-    use_fast_heartbeats()
+    use_fastdds_profile(heartbeat_period=HEARTBEAT_PERIOD)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     node = None
@@ -402,9 +384,9 @@ def main(args=None):
         print(f'replaying {len(playlist.messages)} messages on {len(node.pubs)} topics from '
               f'{bag_dir} {mode}' + (' with /clock from the stamps' if node.v['clock'] else '')
               + (', looping' if node.v['loop'] else ''), flush=True)
-        if node.v['delay'] > 0:
-            time.sleep(node.v['delay'])
         node.wait_for_subscribers()
+        if node.v['delay'] > 0:   # a subscriber's side of the match may come later than ours
+            time.sleep(node.v['delay'])
         t_start = time.monotonic()
         while True:
             node.play_once()

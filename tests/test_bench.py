@@ -1,0 +1,47 @@
+"""The bench scripts run on a tiny case and end with their JSON line. Not timed: benchmarks measure, tests
+only check that they still work (figures and targets are in bench/results.md, written by full runs)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+def run_bench(script, *args, timeout=300):
+    proc = subprocess.run([sys.executable, str(REPO / 'bench' / script), *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout)
+    assert proc.returncode == 0, f'{script} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}'
+    last = proc.stdout.strip().splitlines()[-1]
+    return json.loads(last)
+
+
+def test_pingpong():
+    fig = run_bench('pingpong.py', '-n', '50', '--warmup', '10', '--idle', '0.1')
+    assert fig['mode'] == 'node' and fig['n'] == 50 and fig['rt_us']['median'] > 0
+
+
+def test_sil_loop():
+    fig = run_bench('sil_loop.py', '--quick', '--no-write')
+    assert fig['without_recorder']['ratio_cycle_to_round_trip'] > 0
+    assert fig['with_recorder']['real_time_factor'] > 0
+    assert {'ratio_cycle_to_round_trip', 'real_time_factor', 'target_ratio', 'target_rtf', 'met'} <= fig.keys()
+
+
+def test_realtime():
+    fig = run_bench('realtime.py', '--quick', '--no-write')
+    assert fig['100hz_without_recorder']['cycles'] > 0 and 'met' in fig
+
+
+def test_sim_offline():
+    fig = run_bench('sim_offline.py', '--quick', '--no-write')
+    assert fig['rtf_N5'] > 0 and fig['cost_N50_over_N5'] > 0 and 'met' in fig
+
+
+def test_recorder_rate():
+    fig = run_bench('recorder_rate.py', '--quick', '--no-write')
+    assert fig['runs_depth10'][0]['sent'] > 0 and 'max_zero_loss_rate_depth10' in fig

@@ -1,0 +1,155 @@
+"""`flexsat regress` and `flexsat report` on a real recorded lockstep run.
+
+regress: a fresh controller process, driven in lockstep by the recorded measurement and
+reference, must give the recorded torques exactly (same code, same inputs); a changed gain or
+initial estimate must make it fail. report: the metrics from the bag alone equal those of
+`flexsat sim` with the same parameters (the lockstep loop reproduces the offline loop).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from flexsat_ros import bag_run, cli
+from flexsat_ros.bag import BagWriter, read_bag
+from flexsat_ros.processes import ProcessSet, ros_env
+from test_recorder import A1, REPO, record_run
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+@pytest.fixture(scope='module')
+def recorded(ros_domain_id, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp('regress_source')
+    with ProcessSet(env=ros_env(ros_domain_id, log_dir=str(tmp / 'ros_log')),
+                    log_dir=tmp / 'procs') as procs:
+        yield record_run(procs, tmp)
+
+
+def flexsat(env, *args, timeout=120):
+    return subprocess.run([sys.executable, '-m', 'flexsat_ros.cli', *map(str, args)], env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def one_error_line(r, command: str) -> str:
+    lines = [ln for ln in r.stderr.splitlines() if f'flexsat {command}: error' in ln]
+    assert r.returncode == 2 and len(lines) == 1, (r.returncode, r.stdout, r.stderr)
+    assert 'Traceback' not in r.stderr
+    return lines[0]
+
+
+# --- regress -----------------------------------------------------------------------------------
+def test_regress_unchanged_controller_reproduces_the_torques(recorded, ros_environ):
+    r = flexsat(ros_environ, 'regress', recorded.bag, '--json')
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    print(out)
+    assert out['passed'] and out['run_params_found']
+    assert out['samples'] == recorded.status['cycles'] == 300
+    assert out['max_abs_deviation'] <= 1e-12 * out['max_abs_recorded_torque']
+    assert out['max_abs_recorded_torque'] > 1.0
+    # The text form says the same.
+    r = flexsat(ros_environ, 'regress', recorded.bag)
+    assert r.returncode == 0 and 'PASS' in r.stdout and 'max |u - u_recorded|' in r.stdout
+
+
+def test_regress_changed_gain_fails(recorded, ros_environ):
+    r = flexsat(ros_environ, 'regress', recorded.bag, '-p', 'gamma:=0.001', '--json')
+    out = json.loads(r.stdout)
+    print(out)
+    assert r.returncode == 1 and not out['passed'] and out['overrides'] == {'gamma': 0.001}
+    assert out['max_rel_deviation'] > out['tolerance']
+    # A loose tolerance accepts the same change; a plant-only params file changes nothing.
+    r = flexsat(ros_environ, 'regress', recorded.bag, '-p', 'gamma:=0.001', '--tolerance', '1e-3')
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = flexsat(ros_environ, 'regress', recorded.bag, '--params-file', REPO / 'config' / 'A3.yaml')
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_regress_params_file_override_fails(recorded, ros_environ):
+    """A2's controller starts from ky_hat(0) = 0: far from the recorded A1 torques."""
+    r = flexsat(ros_environ, 'regress', recorded.bag, '--params-file', REPO / 'config' / 'A2.yaml',
+                '--json')
+    out = json.loads(r.stdout)
+    assert r.returncode == 1 and out['overrides']['ky_hat_initial'] == 0.0
+    assert out['max_rel_deviation'] > 0.1
+    assert 'FAIL' in flexsat(ros_environ, 'regress', recorded.bag, '-p', 'lam:=99.0').stdout
+
+
+def test_regress_errors(recorded, ros_environ, tmp_path):
+    line = one_error_line(flexsat(ros_environ, 'regress', tmp_path / 'nope'), 'regress')
+    assert 'bag directory not found' in line
+    bad = tmp_path / 'bad'        # a flipped byte inside the compressed chunk
+    shutil.copytree(recorded.bag, bad)
+    f = next(bad.glob('*.mcap'))
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    f.write_bytes(bytes(data))
+    assert 'corrupt' in one_error_line(flexsat(ros_environ, 'regress', bad), 'regress')
+    no_loop = tmp_path / 'no_loop'
+    with BagWriter(no_loop) as w:
+        w.add_topic('/flexsat/truth', 'sensor_msgs/msg/JointState')
+        for m in read_bag(recorded.bag, ['/flexsat/truth']):
+            w.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
+    line = one_error_line(flexsat(ros_environ, 'regress', no_loop), 'regress')
+    assert 'no flexsat/measurement topic' in line
+    line = one_error_line(flexsat(ros_environ, 'regress', recorded.bag, '-p', 'num_modes:=3'),
+                          'regress')
+    assert 'belongs to the plant' in line
+    line = one_error_line(flexsat(ros_environ, 'regress', recorded.bag, '-p', 'gamma:=-1.0'),
+                          'regress')
+    assert 'gamma' in line and 'out of range' in line
+
+
+# --- report ------------------------------------------------------------------------------------
+def test_report_equals_sim(recorded, capsys):
+    assert cli.main(['report', str(recorded.bag), '--json']) == 0
+    from_bag = json.loads(capsys.readouterr().out)
+    assert cli.main(['sim', '--params-file', A1, '-p', 'duration:=3.0', '--json']) == 0
+    from_sim = json.loads(capsys.readouterr().out)
+    assert from_bag['case'] == from_sim['case'] == 'A1'
+    assert from_bag['run_params_found'] and from_bag['complete'] and from_bag['num_modes'] == 5
+    worst = 0.0
+    for key, value in from_sim.items():
+        if key == 'case':
+            continue
+        got = from_bag[key]
+        for a, b in zip(got if isinstance(got, list) else [got],
+                        value if isinstance(value, list) else [value]):
+            assert a == pytest.approx(b, rel=1e-12, abs=1e-15), key
+            worst = max(worst, abs(a - b) / max(abs(b), 1e-300))
+    print(f'report vs sim: largest relative difference {worst:.3g}')
+
+
+def test_report_text_and_figure(recorded, tmp_path, capsys):
+    png = tmp_path / 'fig.png'
+    assert cli.main(['report', str(recorded.bag), '--out', str(png)]) == 0
+    out = capsys.readouterr().out
+    assert 'flexsat report' in out and 'case A1, N = 5, 100 Hz, 3 s' in out
+    assert 'max |u|' in out and 'paper A1' in out and f'figure: {png}' in out
+    assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    tr, values = bag_run.load(recorded.bag)
+    assert values == recorded.values and len(tr.t) == len(tr.u) + 1 == 301
+
+
+def test_report_errors(recorded, tmp_path, capsys):
+    assert cli.main(['report', str(tmp_path / 'nope')]) == 2
+    assert 'flexsat report: error: bag directory not found' in capsys.readouterr().err
+    bad = tmp_path / 'bad'
+    shutil.copytree(recorded.bag, bad)
+    f = next(bad.glob('*.mcap'))
+    f.write_bytes(b'garbage!' + f.read_bytes()[8:])
+    assert cli.main(['report', str(bad)]) == 2
+    assert 'not an MCAP file' in capsys.readouterr().err
+    only_clock = tmp_path / 'only_clock'
+    with BagWriter(only_clock) as w:
+        w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
+        for m in read_bag(recorded.bag, ['/clock']):
+            w.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
+    assert cli.main(['report', str(only_clock)]) == 2
+    err = capsys.readouterr().err
+    assert 'no flexsat/truth topic in the bag (has: /clock)' in err and len(err.splitlines()) == 1

@@ -1,0 +1,222 @@
+"""The replay node: a recorded lockstep run is replayed and recorded again by the recorder.
+
+The second recorder is the independent subscriber: its bag says what went over DDS, when (log
+time = receive time) and with which bytes. Timed replay at rate 1 must reproduce the recorded
+spacing (stated tolerance: |error| p99 <= 10 ms, max <= 50 ms, after removing the constant start
+offset; best of two attempts, as the machine may be busy; typically p99 1-5 ms); fast replay must
+deliver every message, byte for byte and in order per topic, quicker than recorded. Error cases:
+one line on stderr, exit status 2.
+"""
+from __future__ import annotations
+
+import collections
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flexsat_ros.bag import BagWriter, bag_info, read_bag
+from flexsat_ros.processes import ProcessSet, ros_env
+from test_recorder import LOOP, record_run
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+TIMING_P99_S = 0.010
+TIMING_MAX_S = 0.050
+
+
+@pytest.fixture(scope='module')
+def recorded(ros_domain_id, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp('replay_source')
+    with ProcessSet(env=ros_env(ros_domain_id, log_dir=str(tmp / 'ros_log')),
+                    log_dir=tmp / 'procs') as procs:
+        yield record_run(procs, tmp)
+
+
+def replay_and_record(procs, tmp: Path, bag: Path, replay_args=(), record_topics=LOOP,
+                      name='again', wait=True, stop_after: float | None = None):
+    """Replay ``bag`` into a fresh recorder of ``record_topics``; return (bag2, replay output)."""
+    out = tmp / name
+    rec = procs.start_node('recorder', ['--bag', str(out), '--topics', *record_topics],
+                           name=f'recorder_{name}')
+    assert rec.wait_for_output('recording', 15), rec.output()
+    rp = procs.start_node('flexsat', ['replay', str(bag), '--wait-for-subscribers', '1',
+                                      *replay_args],
+                          name=f'replay_{name}')
+    if stop_after is None:
+        assert rp.wait(60) == 0, rp.output()
+    else:
+        time.sleep(stop_after)
+        assert rp.running, rp.output()
+        rp.stop()
+        assert rp.returncode == 0, rp.output()
+    rec.stop()
+    assert rec.returncode == 0, rec.output()
+    return out, rp.output()
+
+
+def by_topic(bag, topics=None):
+    out = collections.defaultdict(list)
+    for msg in read_bag(bag, topics):
+        out[msg.topic].append(msg)
+    return out
+
+
+def timing_errors(a, b):
+    """|replayed - recorded| offset from the first message [s], per message, after removing the
+    constant start offset (median)."""
+    t0a = min(m.log_time_ns for v in a.values() for m in v)
+    t0b = min(m.log_time_ns for v in b.values() for m in v)
+    errors = []
+    for topic in a:
+        for x, y in zip(a[topic], b[topic]):
+            assert x.data == y.data and x.publish_time_ns == y.publish_time_ns
+            errors.append(((y.log_time_ns - t0b) - (x.log_time_ns - t0a)) * 1e-9)
+    return np.abs(np.array(errors) - np.median(errors))
+
+
+def test_rate_1_follows_the_recorded_spacing(recorded, procs, tmp_path):
+    """Two attempts: this is wall-clock timing on a machine that may be busy with other work."""
+    a = by_topic(recorded.bag, LOOP)
+    span = max(m.log_time_ns for v in a.values() for m in v) - min(
+        m.log_time_ns for v in a.values() for m in v)
+    for attempt in range(2):
+        again, output = replay_and_record(procs, tmp_path, recorded.bag, ['--topics', *LOOP],
+                                          name=f'again{attempt}')
+        b = by_topic(again)
+        assert {t: len(v) for t, v in a.items()} == {t: len(v) for t, v in b.items()}
+        err = timing_errors(a, b)
+        p99, worst = np.percentile(err, 99), err.max()
+        print(f'rate 1 timing error over {span * 1e-9:.3f} s, {len(err)} messages: median '
+              f'{np.median(err) * 1e3:.3f} ms, p99 {p99 * 1e3:.3f} ms, max {worst * 1e3:.3f} ms')
+        if p99 <= TIMING_P99_S and worst <= TIMING_MAX_S:
+            break
+    assert p99 <= TIMING_P99_S
+    assert worst <= TIMING_MAX_S
+    assert 'at rate 1' in output
+
+
+def test_rate_factor_scales_the_timing(recorded, procs, tmp_path):
+    again, _ = replay_and_record(procs, tmp_path, recorded.bag,
+                                 ['--topics', '/flexsat/truth', '--rate', '4'],
+                                 record_topics=['/flexsat/truth'])
+    x = np.array([m.log_time_ns for m in read_bag(recorded.bag, ['/flexsat/truth'])], float)
+    y = np.array([m.log_time_ns for m in read_bag(again)], float)
+    assert len(x) == len(y)
+    ratio = (y[-1] - y[0]) / (x[-1] - x[0])
+    assert abs(ratio - 0.25) < 0.02 + TIMING_MAX_S / ((x[-1] - x[0]) * 1e-9)
+
+
+def test_fast_replay_delivers_everything_in_order(recorded, procs, tmp_path):
+    again, output = replay_and_record(procs, tmp_path, recorded.bag, ['--fast', '--topics', *LOOP])
+    a, b = by_topic(recorded.bag, LOOP), by_topic(again)
+    assert set(a) == set(b) == set(LOOP)
+    for topic in LOOP:
+        assert [m.data for m in a[topic]] == [m.data for m in b[topic]], topic
+    span_a = max(m.log_time_ns for v in a.values() for m in v) - min(
+        m.log_time_ns for v in a.values() for m in v)
+    span_b = max(m.log_time_ns for v in b.values() for m in v) - min(
+        m.log_time_ns for v in b.values() for m in v)
+    assert span_b < span_a
+    assert 'as fast as acknowledged' in output
+
+
+def test_clock_from_the_recorded_stamps(recorded, procs, tmp_path):
+    topics = ['/flexsat/measurement', '/flexsat/truth']
+    again, _ = replay_and_record(procs, tmp_path, recorded.bag,
+                                 ['--fast', '--clock', '--topics', *topics, '/clock'],
+                                 record_topics=[*topics, '/clock'])
+    b = by_topic(again)
+    stamps = sorted({m.publish_time_ns for m in read_bag(recorded.bag, topics)})
+    clock = [m.publish_time_ns for m in b['/clock']]
+    assert clock == stamps               # one tick per new stamp, increasing, none replayed
+    assert len(b['/flexsat/truth']) == len(list(read_bag(recorded.bag, ['/flexsat/truth'])))
+
+
+def test_selection_remap_and_start_offset(recorded, procs, tmp_path):
+    src = list(read_bag(recorded.bag, ['/flexsat/torque']))
+    first = min(m.log_time_ns for m in read_bag(recorded.bag))
+    offset = (src[len(src) // 2].log_time_ns - first) * 1e-9
+    expected = [m.data for m in src if m.log_time_ns >= first + round(offset * 1e9)]
+    again, _ = replay_and_record(
+        procs, tmp_path, recorded.bag,
+        ['--fast', '--topics', '/flexsat/torque', '--remap', '/flexsat/torque=/other/torque',
+         '--start-offset', f'{offset:.9f}'],
+        record_topics=['/other/torque:geometry_msgs/msg/WrenchStamped', '/flexsat/torque'])
+    info = bag_info(again)
+    assert info.topics['/flexsat/torque'].message_count == 0
+    got = [m.data for m in read_bag(again, ['/other/torque'])]
+    assert got == expected and 0 < len(got) < len(src)
+
+
+def test_loop_repeats_until_interrupted(recorded, procs, tmp_path):
+    n = len(list(read_bag(recorded.bag, ['/flexsat/torque'])))
+    again, output = replay_and_record(procs, tmp_path, recorded.bag,
+                                      ['--fast', '--loop', '--topics', '/flexsat/torque'],
+                                      record_topics=['/flexsat/torque'], stop_after=2.5)
+    assert bag_info(again).topics['/flexsat/torque'].message_count >= 2 * n
+    assert 'looping' in output and 'complete pass(es)' in output
+
+
+# --- errors ------------------------------------------------------------------------------------
+def run_replay(env, *args):
+    return subprocess.run([sys.executable, '-m', 'flexsat_ros.cli', 'replay', *map(str, args),
+                           '--delay', '0'], env=env, capture_output=True, text=True, timeout=60)
+
+
+def one_error_line(r) -> str:
+    lines = [ln for ln in r.stderr.splitlines() if 'replay: error' in ln]
+    assert r.returncode == 2 and len(lines) == 1, (r.returncode, r.stderr)
+    assert 'Traceback' not in r.stderr
+    return lines[0]
+
+
+def test_missing_bag(ros_environ, tmp_path):
+    assert 'bag directory not found' in one_error_line(run_replay(ros_environ, tmp_path / 'nope'))
+
+
+def test_corrupt_bag(ros_environ, tmp_path, recorded):
+    bad = tmp_path / 'bad'
+    bad.mkdir()
+    (bad / 'bad_0.mcap').write_bytes(b'this is not an mcap file at all')
+    assert 'not an MCAP file' in one_error_line(run_replay(ros_environ, bad))
+    # A flipped byte inside a compressed chunk: caught before anything is published.
+    flipped = tmp_path / 'flipped'
+    shutil.copytree(recorded.bag, flipped)
+    f = next(flipped.glob('*.mcap'))
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    f.write_bytes(bytes(data))
+    assert 'corrupt' in one_error_line(run_replay(ros_environ, flipped))
+
+
+def test_truncated_bag(ros_environ, tmp_path, recorded):
+    """Cut inside the first chunk: nothing to replay (error); a cut later: a warning and the
+    messages up to the last complete chunk are replayed."""
+    cut = tmp_path / 'cut'
+    cut.mkdir()
+    data = next(recorded.bag.glob('*.mcap')).read_bytes()
+    (cut / 'cut_0.mcap').write_bytes(data[:3000])   # header, metadata, some schemas
+    assert 'no messages to replay' in one_error_line(run_replay(ros_environ, cut))
+    chunks = tmp_path / 'chunks'
+    with BagWriter(chunks, chunk_size=2000) as w:     # many small chunks
+        w.add_topic('/flexsat/torque', 'geometry_msgs/msg/WrenchStamped')
+        for m in read_bag(recorded.bag, ['/flexsat/torque']):
+            w.write('/flexsat/torque', m.data, m.log_time_ns, m.publish_time_ns)
+    f = next(chunks.glob('*.mcap'))
+    f.write_bytes(f.read_bytes()[:f.stat().st_size // 2])
+    (chunks / 'metadata.yaml').unlink()
+    r = run_replay(ros_environ, chunks, '--fast')
+    assert r.returncode == 0, r.stderr
+    assert 'incomplete' in r.stderr and 'replayed' in r.stdout
+
+
+def test_unknown_topic(ros_environ, recorded):
+    line = one_error_line(run_replay(ros_environ, recorded.bag, '--topics', '/flexsat/nope'))
+    assert 'unknown topic /flexsat/nope' in line and '/flexsat/torque' in line
+    line = one_error_line(run_replay(ros_environ, recorded.bag, '--remap', '/nope=/x'))
+    assert 'remap of unknown topic /nope' in line
