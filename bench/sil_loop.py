@@ -79,11 +79,15 @@ def fly(values: dict, *, record: bool, env: dict, repo: Path, work: Path, timeou
             for p in nodes.values():
                 c.set_fifo(p.pid, rt_priority)
         meter = c.CpuMeter({n: p.pid for n, p in nodes.items()})
+        spy_exe = shutil.which('py-spy') or str(Path(sys.executable).parent / 'py-spy')
+        if profile and not os.path.exists(spy_exe):
+            print('--profile: py-spy not found (pip install py-spy); profile skipped', flush=True)
+            profile = False
         if profile:
             for n, p in nodes.items():
                 out = work / f'pyspy_{n}.txt'
                 spies.append((n, out, subprocess.Popen(
-                    [shutil.which('py-spy') or str(Path(sys.executable).parent / 'py-spy'), 'record',
+                    [spy_exe, 'record',
                      '--pid', str(p.pid), '--format', 'raw', '--rate', '250', '--nonblocking',
                      '-o', str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)))
         deadline = time.monotonic() + timeout
@@ -133,7 +137,7 @@ def fly(values: dict, *, record: bool, env: dict, repo: Path, work: Path, timeou
         expect = {t: cycles + (1 if t in ('/flexsat/truth', '/clock') else 0) for t in loop}
         r['bag'] = {'complete': info.complete, 'counts': loop,
                     'missing': sum(max(0, expect[t] - loop[t]) for t in loop)}
-    if profile:
+    if spies:
         r['profile'] = {n: summarize_pyspy(out) for n, out, _ in spies}
     shutil.rmtree(bag_dir, ignore_errors=True)
     return r
@@ -198,6 +202,7 @@ def main(argv=None) -> int:
     ap.add_argument('--quick', action='store_true', help='tiny case: 2 s, 1 repeat, short ping-pong')
     ap.add_argument('--no-write', action='store_true', help='do not update bench/results.md')
     ap.add_argument('--label', help='results.md section of its own for this variant (default: the main one)')
+    ap.add_argument('--note', default='', help='a sentence for results.md saying what the variant is')
     a = ap.parse_args(argv)
     if a.quick:
         a.duration, a.repeat, a.pingpong_n = 2.0, 1, 200
@@ -292,6 +297,8 @@ def _print_run(rec, r):
 
 
 def _print_profile(prof):
+    if 'profile' not in prof:
+        return
     print(f"profile run (py-spy on every node, cycle {prof['cycle_us']:.0f} us):", flush=True)
     for n, p in prof['profile'].items():
         if 'error' in p:
@@ -315,13 +322,14 @@ def _markdown(fig, runs, prof, a) -> str:
     body = (f"Case {fig['case']}, {fig['duration_s']:g} s at {fig['rate_hz']:g} Hz, lockstep; {fig['repeat']} "
             f"interleaved repeats (ping-pong, SIL, ping-pong), medians. Nodes from `{a.repo}`"
             + (f", extra env {a.env}" if a.env else '') + (f", node args {a.node_args}" if a.node_args else '')
-            + '. Round trip: bench/pingpong.py mode `node` (EventsExecutor as the nodes spin it).\n\n'
+            + '. Round trip: bench/pingpong.py mode `node` (EventsExecutor as the nodes spin it).'
+            + (f' {a.note}' if a.note else '') + '\n\n'
             + c.table(['variant', 'cycle µs', 'cycles/s', 'RTF', 'round trip µs', 'ratio', 'ratio per run',
                        'CPU µs/cycle plant / ctrl / ref / rec', 'CPU total', 'bag missing', 'other jobs (cores)'],
                       rows)
             + f"\n\nTargets: ratio <= {TARGET_RATIO} and RTF >= {TARGET_RTF}: "
             + ('met' if fig['met'] else 'not met') + '.\n')
-    if prof is not None:
+    if prof is not None and 'profile' in prof:
         body += '\nProfile (py-spy, share of samples):\n\n'
         for n, p in prof['profile'].items():
             if 'error' in p:

@@ -475,7 +475,7 @@ class BagWriter:
 
     def __init__(self, bag_dir, *, compression: str = 'zstd',
                  chunk_size: int = DEFAULT_CHUNK_SIZE, max_bag_size: int = 0,
-                 max_bag_duration: float = 0):
+                 max_bag_duration: float = 0, custom_data: dict[str, str] | None = None):
         compression = compression or 'none'
         if compression not in ('zstd', 'lz4', 'none'):
             raise ValueError(f"compression must be 'zstd', 'lz4' or 'none', got {compression!r}")
@@ -488,6 +488,7 @@ class BagWriter:
         self._max_size = int(max_bag_size)
         self._max_duration_ns = int(round(max_bag_duration * 1e9))
         self._ros_distro = os.environ.get('ROS_DISTRO') or 'jazzy'
+        self._custom_data = {str(k): str(v) for k, v in (custom_data or {}).items()}
         self._topics: dict[str, _Topic] = {}
         self._files: list[_FileWriter] = []
         self._yaml_offsets: dict[str, int] = {}  # file -> offset metadata.yaml describes
@@ -678,9 +679,13 @@ class BagWriter:
                  'duration': {'nanoseconds': (d.end or 0) - (d.start or 0)},
                  'message_count': d.count}
                 for name, d in files],
-            'custom_data': None,
+            'custom_data': dict(self._custom_data) or None,
             'ros_distro': self._ros_distro,
         }
+
+    def set_custom_data(self, key: str, value: str) -> None:
+        """Change one custom_data entry; it reaches the files with the next metadata write."""
+        self._custom_data[str(key)] = str(value)
 
     def _write_metadata_yaml(self) -> None:
         """Write metadata.yaml atomically (temp file + os.replace)."""

@@ -5,10 +5,12 @@ Times on the wire are integer nanoseconds of sim time (``builtin_interfaces/Time
 """
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-# Loop topics: every sample matters (lockstep waits for them), so reliable, small history.
+# Loop topics: every sample matters (lockstep waits for them, the bag keeps them), so reliable, with a
+# writer history deep enough that a reader preempted for a while (a recorder on a loaded machine) can
+# still be sent what it missed. Depth costs nothing per message here (bench/pingpong.py --depth).
 LOOP_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
-    depth=10,
+    depth=1000,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )

@@ -6,7 +6,8 @@ readers (mcap + mcap_ros2's decoder; rosbags' AnyReader) and its per-topic count
 what the plant says it published. Crash cases: SIGINT finalizes (summary, footer); SIGKILL leaves
 a bag flexsat_ros.bag reads up to its last chunk, which is at most ~1 s (flush period) old.
 
-``record_run`` is also used by tests/test_replay.py and tests/test_regress_report.py.
+The recorded run (``shared_recording``) is also read by tests/test_replay.py and
+tests/test_regress_report.py; it is flown once per session.
 """
 from __future__ import annotations
 
@@ -136,12 +137,23 @@ def missing_samples(run: RunRecord) -> dict:
     return {t: (len(stamps[t]), n) for t, n in expected.items() if len(stamps[t]) != n}
 
 
+_SHARED: dict = {}
+
+
+def shared_recording(ros_domain_id, tmp_path_factory) -> RunRecord:
+    """The one recorded 3 s A1 run of this pytest session (flown on first use), read-only: the
+    tests of test_recorder, test_replay and test_regress_report all read it."""
+    if 'run' not in _SHARED:
+        tmp = tmp_path_factory.mktemp('recorded')
+        with ProcessSet(env=ros_env(ros_domain_id, log_dir=str(tmp / 'ros_log')),
+                        log_dir=tmp / 'procs') as procs:
+            _SHARED['run'] = record_run(procs, tmp)
+    return _SHARED['run']
+
+
 @pytest.fixture(scope='module')
 def recorded(ros_domain_id, tmp_path_factory):
-    tmp = tmp_path_factory.mktemp('recorded')
-    with ProcessSet(env=ros_env(ros_domain_id, log_dir=str(tmp / 'ros_log')),
-                    log_dir=tmp / 'procs') as procs:
-        yield record_run(procs, tmp)
+    return shared_recording(ros_domain_id, tmp_path_factory)
 
 
 def expected_counts(status: dict) -> dict:
@@ -352,7 +364,7 @@ def test_disk_full_is_an_error(tmp_path, ros_environ):
     proc = subprocess.Popen(['bash', '-c', cmd], env=ros_environ, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        out, err = proc.communicate(timeout=2)  # it may fail already, or wait for messages
+        out, err = proc.communicate(timeout=1)  # it may fail already, or wait for messages
     except subprocess.TimeoutExpired:
         proc.send_signal(signal.SIGINT)     # closing adds every topic's schema: > 24 KiB
         out, err = proc.communicate(timeout=30)

@@ -16,18 +16,14 @@ import pytest
 
 from flexsat_ros import bag_run, cli
 from flexsat_ros.bag import BagWriter, read_bag
-from flexsat_ros.processes import ProcessSet, ros_env
-from test_recorder import A1, REPO, record_run
+from test_recorder import A1, REPO, shared_recording
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 
 @pytest.fixture(scope='module')
 def recorded(ros_domain_id, tmp_path_factory):
-    tmp = tmp_path_factory.mktemp('regress_source')
-    with ProcessSet(env=ros_env(ros_domain_id, log_dir=str(tmp / 'ros_log')),
-                    log_dir=tmp / 'procs') as procs:
-        yield record_run(procs, tmp)
+    return shared_recording(ros_domain_id, tmp_path_factory)
 
 
 def flexsat(env, *args, timeout=120):

@@ -20,8 +20,7 @@ import numpy as np
 import pytest
 
 from flexsat_ros.bag import BagWriter, bag_info, read_bag
-from flexsat_ros.processes import ProcessSet, ros_env
-from test_recorder import LOOP, record_run
+from test_recorder import LOOP, shared_recording
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -31,10 +30,7 @@ TIMING_MAX_S = 0.050
 
 @pytest.fixture(scope='module')
 def recorded(ros_domain_id, tmp_path_factory):
-    tmp = tmp_path_factory.mktemp('replay_source')
-    with ProcessSet(env=ros_env(ros_domain_id, log_dir=str(tmp / 'ros_log')),
-                    log_dir=tmp / 'procs') as procs:
-        yield record_run(procs, tmp)
+    return shared_recording(ros_domain_id, tmp_path_factory)
 
 
 def replay_and_record(procs, tmp: Path, bag: Path, replay_args=(), record_topics=LOOP,

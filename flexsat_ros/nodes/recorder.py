@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import importlib
-import inspect
 import os
 import signal
 import struct
@@ -187,31 +186,6 @@ def leading_stamp_ns(data: bytes) -> int | None:
     return sec * 1_000_000_000 + nsec
 
 
-class RunBagWriter(bagmod.BagWriter):
-    """BagWriter whose metadata (metadata.yaml and the MCAP rosbag2 record) carries custom_data."""
-
-    def __init__(self, bag_dir, *, custom_data: dict[str, str] | None = None, **kwargs):
-        self._custom_data = {str(k): str(v) for k, v in (custom_data or {}).items()}
-        super().__init__(bag_dir, **kwargs)
-
-    def set_custom_data(self, key: str, value: str) -> None:
-        """Change one entry; it reaches the files with the next metadata write."""
-        self._custom_data[str(key)] = str(value)
-
-    def _metadata(self) -> dict:
-        meta = super()._metadata()
-        if self._custom_data:
-            meta['custom_data'] = dict(self._custom_data)
-        return meta
-
-
-def make_writer(bag_dir, custom_data: dict, **kwargs) -> bagmod.BagWriter:
-    """A BagWriter with ``custom_data`` (uses BagWriter's own option once it has one)."""
-    if 'custom_data' in inspect.signature(bagmod.BagWriter.__init__).parameters:
-        return bagmod.BagWriter(bag_dir, custom_data=custom_data, **kwargs)
-    return RunBagWriter(bag_dir, custom_data=custom_data, **kwargs)
-
-
 def _descriptor(name, ptype, description, *, int_range=None, float_range=None):
     d = ParameterDescriptor(name=name, type=ptype, description=description, read_only=True)
     if int_range:
@@ -317,7 +291,8 @@ class RecorderNode(Node):
         self.subs: dict[str, object] = {}
         self.lost: dict[str, int] = {}
         try:
-            self.writer = make_writer(self.bag_dir, custom, compression=v['compression'],
+            self.writer = bagmod.BagWriter(
+                self.bag_dir, custom_data=custom, compression=v["compression"],
                                       chunk_size=v['chunk_size'], max_bag_size=v['max_bag_size'],
                                       max_bag_duration=v['max_bag_duration'])
         except bagmod.BagError as exc:
