@@ -292,9 +292,9 @@ class RecorderNode(Node):
         self.lost: dict[str, int] = {}
         try:
             self.writer = bagmod.BagWriter(
-                self.bag_dir, custom_data=custom, compression=v["compression"],
-                                      chunk_size=v['chunk_size'], max_bag_size=v['max_bag_size'],
-                                      max_bag_duration=v['max_bag_duration'])
+                self.bag_dir, custom_data=custom, compression=v['compression'],
+                chunk_size=v['chunk_size'], max_bag_size=v['max_bag_size'],
+                max_bag_duration=v['max_bag_duration'])
         except bagmod.BagError as exc:
             raise StartupError(str(exc)) from None
         self._gate_topic = self.resolve_topic_name(m.MEASUREMENT)
