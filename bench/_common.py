@@ -11,6 +11,7 @@ import os
 import platform
 import re
 import statistics
+import subprocess
 import sys
 from pathlib import Path
 
@@ -44,15 +45,20 @@ def machine() -> dict:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
             pass
+    try:
+        commit = subprocess.run(['git', '-C', str(REPO), 'describe', '--always', '--dirty'], capture_output=True,
+                                text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ''
     return {'cores': os.cpu_count(), 'cpu': model, 'load_avg': load_avg(),
-            'python': platform.python_version(), 'packages': versions}
+            'python': platform.python_version(), 'packages': versions, 'commit': commit or 'unknown'}
 
 
 def machine_line(m: dict) -> str:
     pk = ', '.join(f'{k} {v}' for k, v in m['packages'].items())
     return (f"{m['cores']} cores ({m['cpu'] or 'unknown CPU'}), load average {m['load_avg'][0]:.2f} / "
             f"{m['load_avg'][1]:.2f} / {m['load_avg'][2]:.2f} (1 / 5 / 15 min) at the start; Python "
-            f"{m['python']}; {pk}")
+            f"{m['python']}; {pk}; checkout {m.get('commit', 'unknown')}")
 
 
 # --------------------------------------------------------------------------------------------- /proc
