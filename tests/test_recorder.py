@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from flexsat_ros import bag_run, params
+from flexsat_ros import bag_run, params, sil
 from flexsat_ros.bag import bag_info, read_bag
 from flexsat_ros.nodes import recorder
 from flexsat_ros.processes import ProcessSet, ros_env
@@ -61,16 +61,9 @@ def write_run_params(path: Path, values: dict) -> Path:
 
 
 def parse_status(text: str) -> dict:
-    match = re.search(r'run complete: (.*)', text)
-    assert match, f'plant did not complete:\n{text[-3000:]}'
-    out = {}
-    for item in match.group(1).split(', '):
-        key, _, value = item.partition('=')
-        try:
-            out[key] = int(value)
-        except ValueError:
-            out[key] = value
-    return out
+    status = sil.parse_status(text)
+    assert status, f'plant did not complete:\n{text[-3000:]}'
+    return status
 
 
 def record_run(procs: ProcessSet, tmp: Path, *, retry: bool = True, name: str = 'run',

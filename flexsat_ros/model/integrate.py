@@ -87,7 +87,6 @@ class PlantIntegrator:
         self._R = R
         self._J1, self._Om, self._N = sp.J1, sp.Omega, N
         # Work buffers and fixed views into them, so a substep allocates nothing and slices nothing
-        # (the arithmetic is the same, operation for operation, as the plain version in _g/advance).
         self._xa = np.zeros(n_X)
         self._r = np.zeros(N + 4)
         self._corr = np.zeros(n_X)
@@ -102,21 +101,7 @@ class PlantIntegrator:
         """The nonlinear generalized force of eq. (2) beyond the linear model (13), as
         g = [g_psi, beta Mpp p + gm m_psip]: returns (g_psi, gm, beta)."""
         N = self._N
-        psi, psid, d = float(X[0]), float(X[N + 1]), float(X[2 * N + 2])
-        r = self._R @ X[:2 * N + 3]
-        Mp = r[:N]
-        s = float(Mp @ X[1:N + 1])
-        pMpd = float(Mp @ X[N + 2:2 * N + 2])
-        mp, mwp, kwp, cwpd = float(r[N]), float(r[N + 1]), float(r[N + 2]), float(r[N + 3])
-        Om = self._Om
-        Om2 = Om * Om
-        s2, c2, s1 = math.sin(2.0 * psi), math.cos(2.0 * psi), math.sin(psi)
-        h_psi = -3.0 * Om2 * s2 * (self._J1 - 0.5 * s) - 2.0 * (psid + Om) * pMpd - 3.0 * Om2 * c2 * mp
-        beta = psid * psid + 2.0 * Om * psid + 3.0 * Om2 * s1 * s1
-        gm = -1.5 * Om2 * s2
-        # w' F, the psi-acceleration the linear model would give; F = -K q - C q_dot + h + e0 (u + d).
-        wF = self._w0 * (u + d + h_psi) + gm * self._wp_m + beta * mwp - kwp - cwpd
-        return h_psi - s / (1.0 + s * self._w0) * wF, gm, beta
+        return self._g_fast(X, X[:2 * N + 3], X[1:N + 1], X[N + 2:2 * N + 2], u)
 
     def g(self, X: np.ndarray, u: float) -> np.ndarray:
         """g(X, u) as a vector of generalized forces (for checks; advance uses the factored form)."""
@@ -125,8 +110,8 @@ class PlantIntegrator:
         return np.concatenate(((g_psi,), beta * (self.sc.Mpp @ X[1:N + 1]) + gm * self.sc.m_psip))
 
     def _g_fast(self, X, x, p, pd, u):
-        """_g on preallocated views (x = X[:2N+3], p and pd its p and p_dot parts), operation for operation
-        the same arithmetic; ndarray.dot calls the same BLAS routines as @ with less overhead."""
+        """_g on preallocated views (x = X[:2N+3], p and pd its p and p_dot parts), so a substep allocates
+        and slices nothing; ndarray.dot calls the same BLAS routines as @ with less overhead."""
         N = self._N
         r = self._r
         self._R.dot(x, r)
@@ -141,6 +126,7 @@ class PlantIntegrator:
         h_psi = -3.0 * Om2 * s2 * (self._J1 - 0.5 * s) - 2.0 * (psid + Om) * pMpd - 3.0 * Om2 * c2 * mp
         beta = psid * psid + 2.0 * Om * psid + 3.0 * Om2 * s1 * s1
         gm = -1.5 * Om2 * s2
+        # w' F, the psi-acceleration the linear model would give; F = -K q - C q_dot + h + e0 (u + d).
         wF = self._w0 * (u + d + h_psi) + gm * self._wp_m + beta * mwp - kwp - cwpd
         return h_psi - s / (1.0 + s * self._w0) * wF, gm, beta
 
