@@ -51,7 +51,6 @@ import time
 import rclpy
 import rclpy.executors
 import yaml
-import rclpy.utilities
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -62,6 +61,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from .. import bag as bagmod
 from .. import messages as m
+from .spin import command_line
 
 RUN_PARAMS_KEY = 'flexsat_ros/run_params'   # custom_data: the run's params YAML text
 RUN_CASE_KEY = 'flexsat_ros/case'           # custom_data: case name (A1, ...) if given
@@ -479,10 +479,7 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
 
 
 def main(args=None):
-    args = list(sys.argv if args is None else args)
-    prog = args[0] if args else 'recorder'
-    prog = prog if ' ' in prog else os.path.basename(prog).removesuffix('.py')
-    opts = build_parser(prog).parse_args(rclpy.utilities.remove_ros_args(args)[1:])
+    args, prog, opts = command_line(args, 'recorder', build_parser)
 
     stop = {'signals': 0}
 

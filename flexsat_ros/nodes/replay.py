@@ -29,14 +29,12 @@ on stderr, exit status 2.
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import sys
 import time
 from pathlib import Path
 
 import rclpy
-import rclpy.utilities
 import yaml
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.duration import Duration
@@ -48,6 +46,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from .. import bag as bagmod
 from .. import messages as m
+from .spin import command_line
 from .recorder import StartupError, message_class, use_fastdds_profile
 
 #: Topics whose stamps are wall time, never sim time (not used for a generated /clock).
@@ -359,10 +358,7 @@ def _raise_interrupt(signum, frame):
 
 
 def main(args=None):
-    args = list(sys.argv if args is None else args)
-    prog = args[0] if args else 'replay'
-    prog = prog if ' ' in prog else os.path.basename(prog).removesuffix('.py')
-    opts = build_parser(prog).parse_args(rclpy.utilities.remove_ros_args(args)[1:])
+    args, prog, opts = command_line(args, 'replay', build_parser)
     use_fastdds_profile(heartbeat_period=HEARTBEAT_PERIOD)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)

@@ -11,6 +11,7 @@ import os
 import sys
 
 import rclpy
+import rclpy.utilities
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from .parameters import StartupParameterError
@@ -51,3 +52,11 @@ def run_node(name: str, factory, args=None, until=None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return getattr(node, 'exit_status', 0)
+
+
+def command_line(args, name: str, build_parser):
+    """(argv, program name, options) of a node taking its own options beside --ros-args."""
+    args = list(sys.argv if args is None else args)
+    prog = args[0] if args else name
+    prog = prog if ' ' in prog else os.path.basename(prog).removesuffix('.py')
+    return args, prog, build_parser(prog).parse_args(rclpy.utilities.remove_ros_args(args)[1:])
