@@ -1,9 +1,12 @@
 """ament_python package flexsat_ros; also installs into a plain virtual environment with pip."""
+import runpy
 from glob import glob
 
 from setuptools import find_packages, setup
 
 package_name = 'flexsat_ros'
+# The node list is stated once, in the interface module (plain Python, importable before install).
+NODES = runpy.run_path('flexsat_ros/interface.py')['NODES']
 
 setup(
     name=package_name,
@@ -28,11 +31,7 @@ setup(
     entry_points={
         'console_scripts': [
             'flexsat = flexsat_ros.cli:main',
-            'plant = flexsat_ros.nodes.plant:main',
-            'controller = flexsat_ros.nodes.controller:main',
-            'reference = flexsat_ros.nodes.reference:main',
-            'recorder = flexsat_ros.nodes.recorder:main',
-            'replay = flexsat_ros.nodes.replay:main',
+            *(f'{name} = {module}:main' for name, module in NODES.items()),
         ],
     },
 )

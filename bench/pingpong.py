@@ -2,7 +2,7 @@
 """Transport limit: round trip of one loop step between two node processes.
 
 A "pinger" process publishes ``sensor_msgs/JointState`` (one joint "pitch", stamped) on
-``bench/ping`` with :data:`flexsat_ros.messages.LOOP_QOS`; a "ponger" process answers each one
+``bench/ping`` with :data:`flexsat_ros.nodes.qos.LOOP_QOS`; a "ponger" process answers each one
 with a ``geometry_msgs/WrenchStamped`` on ``bench/pong``; the pinger sends the next ping from
 its pong callback.  After a warm-up it reports the round trip in microseconds (median, p99,
 mean), the loop period, the cost of the publish calls and the CPU time of each process.
@@ -243,7 +243,7 @@ class _WaitSetLoop:
 
 def _loop_qos(args):
     """LOOP_QOS, or a copy with another history depth (--depth)."""
-    from flexsat_ros.messages import LOOP_QOS
+    from flexsat_ros.nodes.qos import LOOP_QOS
     if not args.depth:
         return LOOP_QOS
     from rclpy.qos import QoSProfile

@@ -20,29 +20,13 @@ import numpy as np
 import yaml
 
 from . import bag as bagmod
-from . import messages as m
+from . import interface as m
 from . import params
 from .report import Trajectory
 
-RUN_PARAMS_KEY = 'flexsat_ros/run_params'   # the same keys as nodes/recorder.py writes
-RUN_CASE_KEY = 'flexsat_ros/case'
-
-ROLES = {
-    'measurement': m.MEASUREMENT,
-    'reference': m.REFERENCE,
-    'torque': m.TORQUE,
-    'truth': m.TRUTH,
-    'controller_state': m.CONTROLLER_STATE,
-    'clock': m.CLOCK,
-}
-TYPES = {
-    'measurement': 'sensor_msgs/msg/JointState',
-    'reference': 'geometry_msgs/msg/Vector3Stamped',
-    'torque': 'geometry_msgs/msg/WrenchStamped',
-    'truth': 'sensor_msgs/msg/JointState',
-    'controller_state': 'sensor_msgs/msg/JointState',
-    'clock': 'rosgraph_msgs/msg/Clock',
-}
+RUN_PARAMS_KEY, RUN_CASE_KEY = m.BAG_RUN_PARAMS, m.BAG_CASE
+ROLES = {role: t.name for role, t in m.ROLES.items()}
+TYPES = {role: t.type for role, t in m.ROLES.items()}
 
 
 class RunDataError(bagmod.BagError):

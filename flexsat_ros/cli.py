@@ -18,14 +18,10 @@ import sys
 import numpy as np
 
 from . import params
+from .interface import NODES
 
-NODE_COMMANDS = {
-    'plant': 'flexsat_ros.nodes.plant',
-    'controller': 'flexsat_ros.nodes.controller',
-    'reference': 'flexsat_ros.nodes.reference',
-    'record': 'flexsat_ros.nodes.recorder',
-    'replay': 'flexsat_ros.nodes.replay',
-}
+# `flexsat record` runs the recorder node; the other node commands carry the node's name.
+NODE_COMMANDS = {('record' if name == 'recorder' else name): module for name, module in NODES.items()}
 
 
 class UsageError(Exception):

@@ -17,7 +17,7 @@ from typing import Any
 
 import yaml
 
-NODES = ('plant', 'controller', 'reference')
+from .interface import LOOP_NODES as NODES  # the nodes whose parameters the table holds
 
 
 class ParameterError(ValueError):

@@ -40,6 +40,8 @@ import threading
 import time
 from typing import Iterable, Mapping, Sequence
 
+from . import interface
+
 __all__ = [
     'DOMAIN_IDS', 'DomainLease', 'claim_domain_id', 'domain_lock_dir', 'ros_env', 'node_command',
     'ManagedProcess', 'ProcessSet', 'stop_processes', 'NODES',
@@ -49,15 +51,8 @@ __all__ = [
 #: ids above ~101 collide with Linux's ephemeral port range, and 0 is everybody's default.
 DOMAIN_IDS = range(1, 101)
 
-#: Our node programs: name -> module run with ``python -m``.
-NODES = {
-    'plant': 'flexsat_ros.nodes.plant',
-    'controller': 'flexsat_ros.nodes.controller',
-    'reference': 'flexsat_ros.nodes.reference',
-    'recorder': 'flexsat_ros.nodes.recorder',
-    'replay': 'flexsat_ros.nodes.replay',
-    'flexsat': 'flexsat_ros.cli',
-}
+#: Our programs: node name -> module run with ``python -m``, and the ``flexsat`` command.
+NODES = {**interface.NODES, 'flexsat': 'flexsat_ros.cli'}
 
 # Variables that would reach outside the claimed domain / this host, or that are deprecated.
 _ROS_ENV_REMOVE = ('ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS', 'ROS_DISCOVERY_SERVER',

@@ -31,7 +31,8 @@ import numpy as np
 import yaml
 
 from . import bag_run, params
-from . import messages as m
+from . import interface as m
+from .nodes.qos import LOOP_QOS
 from .bag import BagError
 from .processes import ProcessSet, claim_domain_id, ros_env
 
@@ -169,14 +170,14 @@ def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float):
     try:
         node = rclpy.create_node('flexsat_regress', context=ctx, enable_rosout=False,
                                  start_parameter_services=False)
-        pub_meas = node.create_publisher(JointState, m.MEASUREMENT, m.LOOP_QOS)
-        pub_ref = node.create_publisher(Vector3Stamped, m.REFERENCE, m.LOOP_QOS)
-        pub_clock = node.create_publisher(Clock, m.CLOCK, m.LOOP_QOS)
+        pub_meas = node.create_publisher(JointState, m.MEASUREMENT.name, LOOP_QOS)
+        pub_ref = node.create_publisher(Vector3Stamped, m.REFERENCE.name, LOOP_QOS)
+        pub_clock = node.create_publisher(Clock, m.CLOCK.name, LOOP_QOS)
         answers: dict[int, float] = {}
 
         def on_torque(msg):
             answers.setdefault(m.to_ns(msg.header.stamp), msg.wrench.torque.z)
-        sub = node.create_subscription(WrenchStamped, m.TORQUE, on_torque, m.LOOP_QOS)
+        sub = node.create_subscription(WrenchStamped, m.TORQUE.name, on_torque, LOOP_QOS)
         executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(node)
 

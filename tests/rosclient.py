@@ -34,7 +34,8 @@ from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import (DescribeParameters, GetParameters, GetParameterTypes, ListParameters,
                                 SetParameters)
 
-from flexsat_ros import messages as m
+from flexsat_ros import interface as m
+from flexsat_ros.nodes.qos import LOOP_QOS
 from flexsat_ros import params
 from flexsat_ros.model.loop import num_samples, simulate
 from flexsat_ros.sil import parse_status
@@ -45,7 +46,7 @@ DEFAULT_TIMEOUT = 20.0     # s: generous, the machine is shared
 # nodes' depth 10 a Python executor that falls behind a lockstep run (several hundred messages a
 # second on three topics) would see the oldest samples overwritten in its reader queue.
 COLLECT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000,
-                         reliability=m.LOOP_QOS.reliability, durability=m.LOOP_QOS.durability)
+                         reliability=LOOP_QOS.reliability, durability=LOOP_QOS.durability)
 
 
 class Inbox:
@@ -145,7 +146,7 @@ class RosClient:
         inbox.sub = self.node.create_subscription(msg_type, topic, inbox._on_msg, qos)
         return inbox
 
-    def publisher(self, msg_type, topic: str, qos=m.LOOP_QOS):
+    def publisher(self, msg_type, topic: str, qos=LOOP_QOS):
         return self.node.create_publisher(msg_type, topic, qos)
 
     def wait_matched(self, endpoint, count: int = 1, timeout: float = DEFAULT_TIMEOUT) -> None:
@@ -319,10 +320,10 @@ class Loop:
         self.procs, self.ros, self.params_file, self.ns = procs, ros, params_file, ns
         # Measurement last: our endpoints reach a new plant in creation order, so once it counts our
         # measurement subscription (and starts) it knows the others too.
-        self.truth = ros.subscribe(JointState, topic(m.TRUTH, ns))
-        self.torque = ros.subscribe(WrenchStamped, topic(m.TORQUE, ns))
-        self.state = ros.subscribe(JointState, topic(m.CONTROLLER_STATE, ns))
-        self.meas = ros.subscribe(JointState, topic(m.MEASUREMENT, ns))
+        self.truth = ros.subscribe(JointState, topic(m.TRUTH.name, ns))
+        self.torque = ros.subscribe(WrenchStamped, topic(m.TORQUE.name, ns))
+        self.state = ros.subscribe(JointState, topic(m.CONTROLLER_STATE.name, ns))
+        self.meas = ros.subscribe(JointState, topic(m.MEASUREMENT.name, ns))
         self.reference = procs.start_node('reference', node_args(params_file, ns=ns))
         self.controller = procs.start_node('controller', node_args(params_file, ns=ns))
         self.wait_ready(self.reference, 'reference')
@@ -438,11 +439,11 @@ class Responder:
         from geometry_msgs.msg import WrenchStamped
         from sensor_msgs.msg import JointState
         self.ros, self.T, self.torque = ros, period_ns, torque
-        self.pub = ros.node.create_publisher(WrenchStamped, topic(m.TORQUE, ns), m.LOOP_QOS)
+        self.pub = ros.node.create_publisher(WrenchStamped, topic(m.TORQUE.name, ns), LOOP_QOS)
         self.seen: list[int] = []        # samples received (resends included)
         self.answered: list[int] = []
         self._msg = WrenchStamped()
-        self.sub = ros.node.create_subscription(JointState, topic(m.MEASUREMENT, ns), self._on_meas,
+        self.sub = ros.node.create_subscription(JointState, topic(m.MEASUREMENT.name, ns), self._on_meas,
                                                 COLLECT_QOS)
 
     def _on_meas(self, meas) -> None:

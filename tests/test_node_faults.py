@@ -16,7 +16,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from flexsat_ros import messages as m
+from flexsat_ros import interface as m
 from flexsat_ros import params
 from flexsat_ros.model.loop import PlantModel, num_samples, period_ns, simulate
 from rosclient import (Loop, Responder, compare_with_simulate, node_args, plant_status, rel_dev,
@@ -75,15 +75,15 @@ def test_timeouts_hold_and_zero_and_no_controller(procs, ros, tmp_path):
     K, T = num_samples(values), period_ns(values['rate_hz'])
     answers = [5.0 + 0.5 * k for k in range(n)]
     truth, plants, responders = {}, {}, {}
-    diag = ros.subscribe(DiagnosticArray, m.DIAGNOSTICS)
+    diag = ros.subscribe(DiagnosticArray, m.DIAGNOSTICS.name)
     for action in ('hold', 'zero'):
         ns = f'/{action}'
-        truth[action] = ros.subscribe(JointState, topic(m.TRUTH, ns))
+        truth[action] = ros.subscribe(JointState, topic(m.TRUTH.name, ns))
         responders[action] = Responder(ros, T, lambda k: answers[k] if k < n else None, ns=ns)
         pfile = write_params(tmp_path / f'{action}.yaml', dict(values, timeout_action=action))
         plants[action] = procs.start_node('plant', node_args(pfile, ns=ns), name=f'plant-{action}')
     alone = dict(values, duration=0.3, torque_timeout=0.05)
-    truth['alone'] = ros.subscribe(JointState, topic(m.TRUTH, '/alone'))
+    truth['alone'] = ros.subscribe(JointState, topic(m.TRUTH.name, '/alone'))
     plants['alone'] = procs.start_node(
         'plant', node_args(write_params(tmp_path / 'alone.yaml', alone), 'min_subscribers:=0', ns='/alone'),
         name='plant-alone')
@@ -145,7 +145,7 @@ def test_nonfinite_torque_rejected_never_integrated(procs, ros, tmp_path):
     K, T, ns = num_samples(values), period_ns(values['rate_hz']), '/nan'
     bad = {5: math.nan, 8: math.inf, 9: -math.inf}
     command = [bad.get(k, 2.0 + 0.1 * k) for k in range(K)]
-    truth = ros.subscribe(JointState, topic(m.TRUTH, ns))
+    truth = ros.subscribe(JointState, topic(m.TRUTH.name, ns))
     Responder(ros, T, lambda k: command[k], ns=ns)
     plant = procs.start_node('plant', node_args(write_params(tmp_path / 'p.yaml', values), ns=ns))
     assert wait_exit(plant, 30.0) == 0, plant.output()[-3000:]
@@ -170,8 +170,8 @@ def test_torque_above_actuator_limit_is_clamped_and_counted(procs, ros, tmp_path
     applied = [max(-2.0, min(2.0, u)) for u in command]
     n_clamped = sum(abs(u) > 2.0 for u in command)
     assert 0 < n_clamped < K
-    truth = ros.subscribe(JointState, topic(m.TRUTH, ns))
-    diag = ros.subscribe(DiagnosticArray, m.DIAGNOSTICS)
+    truth = ros.subscribe(JointState, topic(m.TRUTH.name, ns))
+    diag = ros.subscribe(DiagnosticArray, m.DIAGNOSTICS.name)
     Responder(ros, T, lambda k: command[k], ns=ns)
     plant = procs.start_node('plant', node_args(write_params(tmp_path / 'p.yaml', values), ns=ns))
     assert wait_exit(plant, 30.0) == 0, plant.output()[-3000:]

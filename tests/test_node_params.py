@@ -15,7 +15,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from flexsat_ros import messages as m
+from flexsat_ros import interface as m
 from flexsat_ros import params
 from flexsat_ros.model.adaptive import AdaptiveLaw, Gains
 from flexsat_ros.model.loop import make_generator
@@ -211,10 +211,10 @@ def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
     psi_dot = 0.02 * np.cos(0.2 * k_)
     gen = make_generator(A1)
     v_all = np.array([gen.advance_to(k * T).copy() for k in range(n)])
-    pub_meas = ros.publisher(JointState, topic(m.MEASUREMENT, ns))
-    pub_ref = ros.publisher(Vector3Stamped, topic(m.REFERENCE, ns))
-    torque = ros.subscribe(WrenchStamped, topic(m.TORQUE, ns))
-    state = ros.subscribe(JointState, topic(m.CONTROLLER_STATE, ns))
+    pub_meas = ros.publisher(JointState, topic(m.MEASUREMENT.name, ns))
+    pub_ref = ros.publisher(Vector3Stamped, topic(m.REFERENCE.name, ns))
+    torque = ros.subscribe(WrenchStamped, topic(m.TORQUE.name, ns))
+    state = ros.subscribe(JointState, topic(m.CONTROLLER_STATE.name, ns))
     for endpoint in (pub_meas, pub_ref, torque.sub, state.sub):
         ros.wait_matched(endpoint)
 
@@ -284,8 +284,8 @@ def test_target_change_starts_a_new_slew(ros, nodes):
     ns = '/slew'
     dt = 50_000_000
     n_ticks, change_after, new_target = 160, 60, -0.5
-    clock = ros.publisher(Clock, topic(m.CLOCK, ns))
-    refs = ros.subscribe(Vector3Stamped, topic(m.REFERENCE, ns))
+    clock = ros.publisher(Clock, topic(m.CLOCK.name, ns))
+    refs = ros.subscribe(Vector3Stamped, topic(m.REFERENCE.name, ns))
     ros.wait_matched(clock)
     ros.wait_matched(refs.sub)
     gen = make_generator(SLEW)

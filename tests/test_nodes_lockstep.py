@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexsat_ros import messages as m
+from flexsat_ros import interface as m
 from flexsat_ros import params
 from rosclient import compare_with_simulate, ros, run_lockstep  # noqa: F401
 

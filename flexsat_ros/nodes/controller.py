@@ -16,7 +16,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from .. import messages as m
+from .. import interface as m
+from .qos import LOOP_QOS
 from ..model.adaptive import Gains
 from ..model.loop import make_law
 from . import parameters
@@ -33,10 +34,10 @@ class ControllerNode(Node):
         self.law = make_law(self.values)
         self.add_post_set_parameters_callback(self._on_params)
 
-        self.pub_torque = self.create_publisher(WrenchStamped, m.TORQUE, m.LOOP_QOS)
-        self.pub_state = self.create_publisher(JointState, m.CONTROLLER_STATE, m.LOOP_QOS)
-        self.create_subscription(JointState, m.MEASUREMENT, self._on_measurement, m.LOOP_QOS)
-        self.create_subscription(Vector3Stamped, m.REFERENCE, self._on_reference, m.LOOP_QOS)
+        self.pub_torque = self.create_publisher(WrenchStamped, m.TORQUE.name, LOOP_QOS)
+        self.pub_state = self.create_publisher(JointState, m.CONTROLLER_STATE.name, LOOP_QOS)
+        self.create_subscription(JointState, m.MEASUREMENT.name, self._on_measurement, LOOP_QOS)
+        self.create_subscription(Vector3Stamped, m.REFERENCE.name, self._on_reference, LOOP_QOS)
         self.create_service(Trigger, '~/reset_estimates', self._on_reset)
 
         self._torque = WrenchStamped()

@@ -27,7 +27,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from .. import messages as m
+from .. import interface as m
+from .qos import LOOP_QOS
 from ..model.integrate import NonFiniteError, PlantIntegrator
 from ..model.loop import PlantModel, num_samples
 from . import parameters
@@ -48,11 +49,11 @@ class PlantNode(Node):
         self.N = self.model.sc.N
         self.add_post_set_parameters_callback(self._on_params)
 
-        self.pub_meas = self.create_publisher(JointState, m.MEASUREMENT, m.LOOP_QOS)
-        self.pub_truth = self.create_publisher(JointState, m.TRUTH, m.LOOP_QOS)
-        self.pub_clock = self.create_publisher(Clock, m.CLOCK, m.LOOP_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, m.DIAGNOSTICS, 10)
-        self.create_subscription(WrenchStamped, m.TORQUE, self._on_torque, m.LOOP_QOS)
+        self.pub_meas = self.create_publisher(JointState, m.MEASUREMENT.name, LOOP_QOS)
+        self.pub_truth = self.create_publisher(JointState, m.TRUTH.name, LOOP_QOS)
+        self.pub_clock = self.create_publisher(Clock, m.CLOCK.name, LOOP_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, m.DIAGNOSTICS.name, m.DIAGNOSTICS_QOS_DEPTH)
+        self.create_subscription(WrenchStamped, m.TORQUE.name, self._on_torque, LOOP_QOS)
         self.create_service(Trigger, '~/start', self._on_start)
 
         self._meas = JointState(name=[m.MEASUREMENT_JOINT], position=[0.0], velocity=[0.0])
@@ -82,7 +83,7 @@ class PlantNode(Node):
     # --- start -------------------------------------------------------------------------------------
     def _peers_ready(self) -> bool:
         return (self.pub_meas.get_subscription_count() >= self.values['min_subscribers']
-                and self.count_publishers(m.TORQUE) >= 1)
+                and self.count_publishers(m.TORQUE.name) >= 1)
 
     def _try_start(self):
         if not self.started and self._peers_ready():

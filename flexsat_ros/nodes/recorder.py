@@ -7,8 +7,8 @@
 Subscriptions are raw (CDR bytes, never decoded), reliable, volatile, with a deep history
 (``qos_depth``) so a burst never overflows them; they exist before anything else happens, and then
 one line ``recording N topics to DIR`` is printed (``flexsat sil`` waits for it). Default topics:
-every flexsat topic of :mod:`flexsat_ros.messages` plus /clock, /diagnostics, /parameter_events and
-/rosout; ``topics`` lists others (``name`` or ``name:pkg/msg/Type``; an unknown type is taken from
+every topic of :data:`flexsat_ros.interface.RECORDED_TOPICS` (loop topics, run start, /clock,
+/diagnostics, /parameter_events, /rosout); ``topics`` lists others (``name`` or ``name:pkg/msg/Type``; an unknown type is taken from
 the graph once a publisher appears).
 
 Per message: log time = receive time (wall clock ns, the middleware's reception timestamp, so a
@@ -60,29 +60,16 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from .. import bag as bagmod
-from .. import messages as m
+from .. import interface as m
 from .spin import command_line
 
-RUN_PARAMS_KEY = 'flexsat_ros/run_params'   # custom_data: the run's params YAML text
-RUN_CASE_KEY = 'flexsat_ros/case'           # custom_data: case name (A1, ...) if given
-RECORDER_KEY = 'flexsat_ros/recorder'       # custom_data: who recorded, when
-LOST_KEY = 'flexsat_ros/lost_messages'      # custom_data: {topic: count} the middleware reported
+RUN_PARAMS_KEY, RUN_CASE_KEY, RECORDER_KEY, LOST_KEY = m.BAG_RUN_PARAMS, m.BAG_CASE, m.BAG_RECORDER, m.BAG_LOST
 
 #: Recorded by default: topic -> type name.
-DEFAULT_TOPICS = {
-    m.MEASUREMENT: 'sensor_msgs/msg/JointState',
-    m.REFERENCE: 'geometry_msgs/msg/Vector3Stamped',
-    m.TORQUE: 'geometry_msgs/msg/WrenchStamped',
-    m.TRUTH: 'sensor_msgs/msg/JointState',
-    m.CONTROLLER_STATE: 'sensor_msgs/msg/JointState',
-    m.CLOCK: 'rosgraph_msgs/msg/Clock',
-    m.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
-    '/parameter_events': 'rcl_interfaces/msg/ParameterEvent',
-    '/rosout': 'rcl_interfaces/msg/Log',
-}
+DEFAULT_TOPICS = dict(m.TOPIC_TYPES)
 
 #: Loop topics the start gate waits for (those of them that are recorded).
-GATE_TOPICS = (m.REFERENCE, m.TORQUE, m.TRUTH, m.CONTROLLER_STATE, m.CLOCK)
+GATE_TOPICS = (m.REFERENCE.name, m.TORQUE.name, m.TRUTH.name, m.CONTROLLER_STATE.name, m.CLOCK.name)
 #: s after the last gate topic matched before subscribing to the measurement: we see a writer
 #: before its node has necessarily seen our reader (the other half of the match); that node then
 #: hears of us within our announcement period (0.2 s) and the endpoint exchange that follows.
@@ -297,7 +284,7 @@ class RecorderNode(Node):
                 max_bag_duration=v['max_bag_duration'])
         except bagmod.BagError as exc:
             raise StartupError(str(exc)) from None
-        self._gate_topic = self.resolve_topic_name(m.MEASUREMENT)
+        self._gate_topic = self.resolve_topic_name(m.MEASUREMENT.name)
         gated = v['start_gate'] and self._gate_topic in wanted and wanted[self._gate_topic]
         self._gate: list[str] | None = None
         if gated:

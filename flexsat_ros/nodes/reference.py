@@ -15,7 +15,8 @@ from geometry_msgs.msg import Vector3Stamped
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from .. import messages as m
+from .. import interface as m
+from .qos import LOOP_QOS
 from ..model.loop import make_generator
 from . import parameters
 from .spin import run_node
@@ -28,8 +29,8 @@ class ReferenceNode(Node):
         self.values = parameters.declare(self, 'reference')
         self.gen = make_generator(self.values)
         self.add_post_set_parameters_callback(self._on_params)
-        self.pub = self.create_publisher(Vector3Stamped, m.REFERENCE, m.LOOP_QOS)
-        self.create_subscription(Clock, m.CLOCK, self._on_clock, m.LOOP_QOS)
+        self.pub = self.create_publisher(Vector3Stamped, m.REFERENCE.name, LOOP_QOS)
+        self.create_subscription(Clock, m.CLOCK.name, self._on_clock, LOOP_QOS)
         self._msg = Vector3Stamped()
         self._msg.header.frame_id = m.ORBIT_FRAME
         self._last_tick = None

@@ -45,12 +45,12 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSPro
 from rclpy.signals import SignalHandlerOptions
 
 from .. import bag as bagmod
-from .. import messages as m
+from .. import interface as m
 from .spin import command_line
 from .recorder import StartupError, message_class, use_fastdds_profile
 
 #: Topics whose stamps are wall time, never sim time (not used for a generated /clock).
-WALL_STAMPED = ('/rosout', '/parameter_events', m.DIAGNOSTICS)
+WALL_STAMPED = ('/rosout', '/parameter_events', m.DIAGNOSTICS.name)
 MIN_DEPTH = 100      # writer history at least: DDS can repair a sample while it is kept
 FAST_DEPTH = 1000    # fast mode: writer history, so DDS can repair anything in flight
 FAST_WINDOW = 500    # fast mode: messages per topic between waits for every acknowledgement
@@ -233,7 +233,7 @@ class ReplayNode(Node):
         self.clock_from_stamps = v['clock']
         self.reliable = {}
         for topic, type_name in playlist.topics.items():
-            if self.clock_from_stamps and topic in (m.CLOCK, m.CLOCK.lstrip('/')):
+            if self.clock_from_stamps and topic in (m.CLOCK.name, m.CLOCK.name.lstrip('/')):
                 continue
             cls = message_class(type_name)
             profile = qos_from_offered(qos.get(topic, []))
@@ -246,10 +246,10 @@ class ReplayNode(Node):
             from rosgraph_msgs.msg import Clock
             self._clock_msg = Clock()
             profile = qos_from_offered(
-                qos.get(m.CLOCK, [{'reliability': 'reliable', 'durability': 'volatile'}]))
+                qos.get(m.CLOCK.name, [{'reliability': 'reliable', 'durability': 'volatile'}]))
             if v['fast']:
                 profile.depth = max(profile.depth, FAST_DEPTH)
-            self.pub_clock = self.create_publisher(Clock, m.CLOCK, profile)
+            self.pub_clock = self.create_publisher(Clock, m.CLOCK.name, profile)
 
     def all_publishers(self):
         return list(self.pubs.values()) + ([self.pub_clock] if self.pub_clock else [])
