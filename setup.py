@@ -30,7 +30,7 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'flexsat = flexsat_ros.cli:main',
+            'flexsat = flexsat_ros.tools.cli:main',
             *(f'{name} = {module}:main' for name, module in NODES.items()),
         ],
     },

@@ -37,7 +37,7 @@ Modes (how both nodes wait for and run callbacks):
              callback sets; a background thread spins (a synchronous "step()" API)
 
 Every process runs on a leased ROS_DOMAIN_ID with localhost discovery and is stopped on exit,
-error or signal (flexsat_ros.processes).
+error or signal (flexsat_ros.tools.processes).
 """
 from __future__ import annotations
 
@@ -54,7 +54,7 @@ from pathlib import Path
 if importlib.util.find_spec('flexsat_ros') is None:  # run from a checkout without an install
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from flexsat_ros.processes import ProcessSet, claim_domain_id, ros_env  # noqa: E402
+from flexsat_ros.tools.processes import ProcessSet, claim_domain_id, ros_env  # noqa: E402
 
 PING = 'bench/ping'
 PONG = 'bench/pong'

@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as c  # noqa: E402
 
 from flexsat_ros import params  # noqa: E402
-from flexsat_ros.processes import claim_domain_id, ros_env  # noqa: E402
+from flexsat_ros.tools.processes import claim_domain_id, ros_env  # noqa: E402
 from sil_loop import fly  # noqa: E402
 
 KEYS = ('cycles', 'missed_deadlines', 'stale_torques', 'torque_age_p50_us', 'torque_age_p99_us',

@@ -32,7 +32,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as c  # noqa: E402
 
-from flexsat_ros.processes import ProcessSet, claim_domain_id, node_command, ros_env  # noqa: E402
+from flexsat_ros.tools.processes import ProcessSet, claim_domain_id, node_command, ros_env  # noqa: E402
 
 TOPIC = 'flexsat/truth'
 JOINTS = ('pitch', 'p1', 'p2', 'p3', 'p4', 'p5', 'tip', 'disturbance')

@@ -36,8 +36,8 @@ import _common as c  # noqa: E402
 
 from bench.pingpong import measure_round_trip  # noqa: E402
 from flexsat_ros import params  # noqa: E402
-from flexsat_ros.processes import ProcessSet, claim_domain_id, node_command, ros_env  # noqa: E402
-from flexsat_ros.sil import RECORDER_READY, params_yaml, parse_status  # noqa: E402
+from flexsat_ros.tools.processes import ProcessSet, claim_domain_id, node_command, ros_env  # noqa: E402
+from flexsat_ros.tools.sil import RECORDER_READY, params_yaml, parse_status  # noqa: E402
 
 TARGET_RATIO = 1.25
 TARGET_RTF = 15.0

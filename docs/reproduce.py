@@ -21,7 +21,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from flexsat_ros import params, report  # noqa: E402
+from flexsat_ros import params  # noqa: E402
+from flexsat_ros.tools import report  # noqa: E402
 from flexsat_ros.model.integrate import NonFiniteError  # noqa: E402
 from flexsat_ros.model.loop import simulate  # noqa: E402
 

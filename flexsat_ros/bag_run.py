@@ -22,7 +22,7 @@ import yaml
 from . import bag as bagmod
 from . import interface as m
 from . import params
-from .report import Trajectory
+from .tools.report import Trajectory
 
 RUN_PARAMS_KEY, RUN_CASE_KEY = m.BAG_RUN_PARAMS, m.BAG_CASE
 ROLES = {role: t.name for role, t in m.ROLES.items()}

@@ -9,7 +9,7 @@ Fixtures
     ``ros_domain_id``  (session) the claimed domain id.
     ``ros_environ``    (function) environment dict for child processes on that domain, with
                        rcl log files under the test's tmp dir.
-    ``procs``          (function) a :class:`flexsat_ros.processes.ProcessSet` using that
+    ``procs``          (function) a :class:`flexsat_ros.tools.processes.ProcessSet` using that
                        environment, logs in ``tmp_path/procs``; every process is stopped at
                        teardown, and on failure each process's output tail is printed.
 
@@ -25,7 +25,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:  # plain `pytest` without an install still finds the package
     sys.path.insert(0, str(REPO_ROOT))
 
-from flexsat_ros.processes import ProcessSet, claim_domain_id, ros_env  # noqa: E402
+from flexsat_ros.tools.processes import ProcessSet, claim_domain_id, ros_env  # noqa: E402
 
 _LEASE = pytest.StashKey()
 _SAVED_ENV = pytest.StashKey()

@@ -38,7 +38,7 @@ from flexsat_ros import interface as m
 from flexsat_ros.nodes.qos import LOOP_QOS
 from flexsat_ros import params
 from flexsat_ros.model.loop import num_samples, simulate
-from flexsat_ros.sil import parse_status
+from flexsat_ros.tools.sil import parse_status
 
 DEFAULT_TIMEOUT = 20.0     # s: generous, the machine is shared
 

@@ -96,7 +96,7 @@ def test_colcon_install_layout(colcon_install):
     assert installed == configs
     pkg_dir = site_packages(prefix) / PKG
     assert (pkg_dir / '__init__.py').is_file()
-    assert (pkg_dir / 'processes.py').is_file()
+    assert (pkg_dir / 'tools' / 'processes.py').is_file()
     assert not (pkg_dir / 'tests').exists() and not (site_packages(prefix) / 'tests').exists()
     if importlib.util.find_spec('ament_index_python') is None:
         return
@@ -111,8 +111,6 @@ def test_colcon_install_layout(colcon_install):
 
 
 def test_installed_flexsat_runs_from_install_tree(colcon_install, tmp_path):
-    if not (REPO / 'flexsat_ros' / 'cli.py').exists():
-        pytest.skip('flexsat_ros/cli.py is not written yet')
     env = ros_run_env(colcon_install)
     exe = ros_run_resolve(PKG, 'flexsat', env)
     # Exactly as ros2 run does it: exec the file (its shebang picks the interpreter).

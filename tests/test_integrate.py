@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from flexsat_ros import params, report
+from flexsat_ros import params
+from flexsat_ros.tools import report
 from flexsat_ros.model.integrate import (DisturbanceNoise, NonFiniteError, PlantIntegrator,
                                          initial_state, substeps_for)
 from flexsat_ros.model.loop import simulate

@@ -20,7 +20,7 @@ from flexsat_ros import params
 from flexsat_ros.model.adaptive import AdaptiveLaw, Gains
 from flexsat_ros.model.loop import make_generator
 from flexsat_ros.model.reference import closed_form
-from flexsat_ros.processes import ProcessSet, ros_env
+from flexsat_ros.tools.processes import ProcessSet, ros_env
 from rosclient import RosClient, node_args, topic, wait_node_ready, write_params
 
 pytestmark = pytest.mark.ros

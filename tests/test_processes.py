@@ -1,4 +1,4 @@
-"""flexsat_ros.processes: domain leases, process groups, escalation and cleanup guarantees."""
+"""flexsat_ros.tools.processes: domain leases, process groups, escalation and cleanup guarantees."""
 import os
 import signal
 import subprocess
@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from flexsat_ros import processes
-from flexsat_ros.processes import (ManagedProcess, ProcessSet, claim_domain_id, node_command,
+from flexsat_ros.tools import processes
+from flexsat_ros.tools.processes import (ManagedProcess, ProcessSet, claim_domain_id, node_command,
                                    ros_env)
 
 PY = sys.executable
@@ -56,7 +56,7 @@ def test_two_concurrent_leases_get_different_ids(tmp_path):
 def test_lease_excludes_other_processes_and_is_released(tmp_path):
     holder = subprocess.Popen(py(f'''
         import sys, time
-        from flexsat_ros.processes import claim_domain_id
+        from flexsat_ros.tools.processes import claim_domain_id
         lease = claim_domain_id([7], lock_dir={str(tmp_path)!r})
         print(lease.domain_id, flush=True)
         sys.stdin.read()
@@ -295,7 +295,7 @@ def test_procs_fixture_gets_isolated_env(procs, ros_domain_id):
 
 PARENT = '''
 import os, sys, time
-from flexsat_ros.processes import ProcessSet
+from flexsat_ros.tools.processes import ProcessSet
 ps = ProcessSet()
 child = ps.start([sys.executable, '-c', 'import time; time.sleep(60)'])
 print(child.pid, flush=True)

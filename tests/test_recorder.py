@@ -25,10 +25,11 @@ from pathlib import Path
 import pytest
 import yaml
 
-from flexsat_ros import bag_run, params, sil
+from flexsat_ros import bag_run, params
+from flexsat_ros.tools import sil
 from flexsat_ros.bag import bag_info, read_bag
 from flexsat_ros.nodes import recorder
-from flexsat_ros.processes import ProcessSet, ros_env
+from flexsat_ros.tools.processes import ProcessSet, ros_env
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -342,7 +343,7 @@ def test_lost_messages_are_reported(procs, tmp_path):
 def test_existing_bag_directory_is_an_error(tmp_path, ros_environ):
     bag = tmp_path / 'exists'
     bag.mkdir()
-    r = subprocess.run([sys.executable, '-m', 'flexsat_ros.cli', 'record', '--bag', str(bag)],
+    r = subprocess.run([sys.executable, '-m', 'flexsat_ros.tools.cli', 'record', '--bag', str(bag)],
                        env=ros_environ, capture_output=True, text=True, timeout=30)
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == [f'flexsat record: error: bag directory already '

@@ -14,7 +14,8 @@ import sys
 
 import pytest
 
-from flexsat_ros import bag_run, cli
+from flexsat_ros import bag_run
+from flexsat_ros.tools import cli
 from flexsat_ros.bag import BagWriter, read_bag
 from test_recorder import A1, REPO, shared_recording
 
@@ -27,7 +28,7 @@ def recorded(ros_domain_id, tmp_path_factory):
 
 
 def flexsat(env, *args, timeout=120):
-    return subprocess.run([sys.executable, '-m', 'flexsat_ros.cli', *map(str, args)], env=env,
+    return subprocess.run([sys.executable, '-m', 'flexsat_ros.tools.cli', *map(str, args)], env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 

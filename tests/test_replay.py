@@ -160,7 +160,7 @@ def test_loop_repeats_until_interrupted(recorded, procs, tmp_path):
 
 # --- errors ------------------------------------------------------------------------------------
 def run_replay(env, *args):
-    return subprocess.run([sys.executable, '-m', 'flexsat_ros.cli', 'replay', *map(str, args),
+    return subprocess.run([sys.executable, '-m', 'flexsat_ros.tools.cli', 'replay', *map(str, args),
                            '--delay', '0'], env=env, capture_output=True, text=True, timeout=60)
 
 

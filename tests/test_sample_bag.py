@@ -11,7 +11,7 @@ from pathlib import Path
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SAMPLE = os.path.join(REPO, 'bags', 'sample_A1')
-CLI = [sys.executable, '-m', 'flexsat_ros.cli']
+CLI = [sys.executable, '-m', 'flexsat_ros.tools.cli']
 
 
 def run_cli(*args, timeout=240):

@@ -11,10 +11,10 @@ import pytest
 
 from flexsat_ros import bag, params
 from flexsat_ros.model.loop import num_samples
-from flexsat_ros.processes import ManagedProcess
+from flexsat_ros.tools.processes import ManagedProcess
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CLI = [sys.executable, '-m', 'flexsat_ros.cli']
+CLI = [sys.executable, '-m', 'flexsat_ros.tools.cli']
 
 
 def run_cli(*args, timeout=180):

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexsat_ros import params, report
+from flexsat_ros import params
+from flexsat_ros.tools import report
 from flexsat_ros.model.integrate import NonFiniteError
 from flexsat_ros.model.loop import num_samples, period_ns, simulate
 
@@ -97,7 +98,7 @@ def test_time_grid_is_integer_ns():
 def flexsat(*args, cwd=None):
     env = dict(os.environ)
     env['PYTHONPATH'] = str(REPO) + os.pathsep + env.get('PYTHONPATH', '')
-    return subprocess.run([sys.executable, '-m', 'flexsat_ros.cli', 'sim', *args], capture_output=True,
+    return subprocess.run([sys.executable, '-m', 'flexsat_ros.tools.cli', 'sim', *args], capture_output=True,
                           text=True, env=env, cwd=cwd or REPO, timeout=120)
 
 

@@ -30,10 +30,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import yaml
 
-from . import bag_run, params
-from . import interface as m
-from .nodes.qos import LOOP_QOS
-from .bag import BagError
+from .. import bag_run, params
+from .. import interface as m
+from ..nodes.qos import LOOP_QOS
+from ..bag import BagError
 from .processes import ProcessSet, claim_domain_id, ros_env
 
 RESEND_PERIOD = 0.2       # s (wall) before an unanswered sample is sent again
@@ -155,7 +155,7 @@ def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float):
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
-    from .nodes.recorder import use_fastdds_profile
+    from ..nodes.recorder import use_fastdds_profile
 
     saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
                                             'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS',

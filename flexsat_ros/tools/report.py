@@ -132,8 +132,8 @@ def run(a) -> int:
 
     import sys
 
-    from . import bag_run
-    from .bag import BagError
+    from .. import bag_run
+    from ..bag import BagError
 
     try:
         rec = bag_run.load_run(a.bag)

@@ -40,8 +40,7 @@ import threading
 import time
 from typing import Iterable, Mapping, Sequence
 
-from . import interface
-
+from .. import interface
 __all__ = [
     'DOMAIN_IDS', 'DomainLease', 'claim_domain_id', 'domain_lock_dir', 'ros_env', 'node_command',
     'ManagedProcess', 'ProcessSet', 'stop_processes', 'NODES',
@@ -52,7 +51,7 @@ __all__ = [
 DOMAIN_IDS = range(1, 101)
 
 #: Our programs: node name -> module run with ``python -m``, and the ``flexsat`` command.
-NODES = {**interface.NODES, 'flexsat': 'flexsat_ros.cli'}
+NODES = {**interface.NODES, 'flexsat': 'flexsat_ros.tools.cli'}
 
 # Variables that would reach outside the claimed domain / this host, or that are deprecated.
 _ROS_ENV_REMOVE = ('ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS', 'ROS_DISCOVERY_SERVER',

@@ -19,7 +19,7 @@ import time
 
 import yaml
 
-from . import params
+from .. import params
 from .processes import ProcessSet, claim_domain_id, ros_env
 
 RECORDER_READY = 'recording'
@@ -177,8 +177,8 @@ def add_arguments(p) -> None:
 
 
 def run(a) -> int:
-    from . import bag_run, report
-
+    from .. import bag_run
+    from . import report
     assignments = list(a.assignments) + ([f'clock_mode:={a.mode}'] if a.mode else [])
     values = params.resolve(a.params_file, assignments)
     case = params.case_name(a.params_file)

@@ -17,8 +17,8 @@ import sys
 
 import numpy as np
 
-from . import params
-from .interface import NODES
+from .. import params
+from ..interface import NODES
 
 # `flexsat record` runs the recorder node; the other node commands carry the node's name.
 NODE_COMMANDS = {('record' if name == 'recorder' else name): module for name, module in NODES.items()}
@@ -36,8 +36,8 @@ def _add_param_options(p: argparse.ArgumentParser) -> None:
 
 def _cmd_sim(a) -> int:
     from . import report
-    from .model.integrate import NonFiniteError
-    from .model.loop import simulate
+    from ..model.integrate import NonFiniteError
+    from ..model.loop import simulate
 
     values = params.resolve(a.params_file, a.assignments)
     try:
@@ -90,9 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 # Subcommands whose options live with their module: (name, module, help).
 EXTRA_COMMANDS: list[tuple[str, str, str]] = [
-    ('sil', 'flexsat_ros.sil', 'fly a run over ROS 2: node processes, recorded to a bag'),
-    ('regress', 'flexsat_ros.regress', 'drive a fresh controller with a recorded run, compare torques'),
-    ('report', 'flexsat_ros.report', 'summary and paper-style figure of a recorded run (bag)'),
+    ('sil', 'flexsat_ros.tools.sil', 'fly a run over ROS 2: node processes, recorded to a bag'),
+    ('regress', 'flexsat_ros.tools.regress', 'drive a fresh controller with a recorded run, compare torques'),
+    ('report', 'flexsat_ros.tools.report', 'summary and paper-style figure of a recorded run (bag)'),
 ]
 
 
