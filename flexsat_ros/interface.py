@@ -92,3 +92,32 @@ def to_ns(stamp) -> int:
 
 def set_stamp(stamp, t_ns: int) -> None:
     stamp.sec, stamp.nanosec = divmod(t_ns, 1_000_000_000)
+
+
+def status_name(node: str, namespace: str = '/') -> str:
+    """The DiagnosticStatus name a node publishes on /diagnostics: 'flexsat plant', 'flexsat sat1/plant'."""
+    ns = namespace.strip('/')
+    return f'flexsat {ns}/{node}' if ns else f'flexsat {node}'
+
+
+def status_values(status) -> dict:
+    """A diagnostic_msgs/DiagnosticStatus as a dict: its key/values (numbers and booleans converted)
+    plus 'level' (0 OK, 1 WARN, 2 ERROR) and 'message'."""
+    out = {}
+    for kv in status.values:
+        text = kv.value
+        if text in ('True', 'False'):
+            out[kv.key] = text == 'True'
+            continue
+        for kind in (int, float):
+            try:
+                out[kv.key] = kind(text)
+                break
+            except ValueError:
+                continue
+        else:
+            out[kv.key] = text
+    level = status.level
+    out.update(level=level if isinstance(level, int) else int.from_bytes(level, 'little'),
+               message=status.message)
+    return out

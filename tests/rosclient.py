@@ -37,8 +37,8 @@ from rcl_interfaces.srv import (DescribeParameters, GetParameters, GetParameterT
 from flexsat_ros import interface as m
 from flexsat_ros.nodes.qos import LOOP_QOS
 from flexsat_ros import params
-from flexsat_ros.model.loop import num_samples, simulate
-from flexsat_ros.tools.sil import parse_status
+from flexsat_ros.model.loop import simulate
+from nominal import num_samples
 
 DEFAULT_TIMEOUT = 20.0     # s: generous, the machine is shared
 
@@ -261,11 +261,25 @@ def wait_exit(proc, timeout: float) -> int:
     return proc.returncode
 
 
-def plant_status(text: str) -> dict:
-    """The plant's final 'run complete: key=value, ...' line as a dict (numbers converted)."""
-    status = parse_status(text)
-    assert status, f'no "run complete:" line in the plant output:\n{text[-3000:]}'
-    return status
+def diagnostics_inbox(ros: 'RosClient') -> Inbox:
+    from diagnostic_msgs.msg import DiagnosticArray
+    return ros.subscribe(DiagnosticArray, m.DIAGNOSTICS.name)
+
+
+def node_status(ros: 'RosClient', inbox: Inbox, node: str = 'plant', ns: str | None = None,
+                until=lambda st: st.get('done') or st.get('reasons'), timeout: float = DEFAULT_TIMEOUT) -> dict:
+    """The last /diagnostics status of ``node`` (interface.status_values), once ``until(status)`` holds."""
+    name = m.status_name(node, ns or '/')
+    found = {}
+
+    def pred():
+        for msg in inbox.snapshot():
+            for st in msg.status:
+                if st.name == name:
+                    found['status'] = m.status_values(st)
+        return 'status' in found and until(found['status'])
+    ros.wait_for(pred, timeout, lambda: f'final status of {name} (last: {found.get("status")})')
+    return found['status']
 
 
 def rel_dev(a, b) -> float:
@@ -323,6 +337,7 @@ class Loop:
         self.truth = ros.subscribe(JointState, topic(m.TRUTH.name, ns))
         self.torque = ros.subscribe(WrenchStamped, topic(m.TORQUE.name, ns))
         self.state = ros.subscribe(JointState, topic(m.CONTROLLER_STATE.name, ns))
+        self.diag = diagnostics_inbox(ros)
         self.meas = ros.subscribe(JointState, topic(m.MEASUREMENT.name, ns))
         self.reference = procs.start_node('reference', node_args(params_file, ns=ns))
         self.controller = procs.start_node('controller', node_args(params_file, ns=ns))
@@ -356,7 +371,7 @@ class Loop:
         rc = wait_exit(plant, timeout or 30.0 + 0.02 * K)
         wall = time.monotonic() - t0
         assert rc == 0, plant.output()[-3000:]
-        status = plant_status(plant.output())
+        status = node_status(self.ros, self.diag, 'plant', self.ns)
         # The plant waits for its last messages to be acknowledged before it exits, so they are here;
         # the wait only covers our executor not having run the callbacks yet.
         self.ros.wait_for(
@@ -382,7 +397,7 @@ def compare_with_simulate(run: dict, values: dict, rel_tol: float = 1e-9, label:
     T = round(1e9 / values['rate_hz'])
     status = run['status']
     assert status['cycles'] == K and status['done'] is True, status
-    assert status['timeouts'] == 0 and status['rejected_nonfinite'] == 0, status
+    assert status['timeouts'] == 0 and not any(k.startswith('fault.') for k in status), status
 
     torques = run['torque'].by_stamp()
     assert sorted(torques) == [k * T for k in range(K)], 'torque stamps are not t_0..t_(K-1)'
@@ -443,6 +458,7 @@ class Responder:
         self.seen: list[int] = []        # samples received (resends included)
         self.answered: list[int] = []
         self._msg = WrenchStamped()
+        self._msg.header.frame_id = m.BODY_FRAME
         self.sub = ros.node.create_subscription(JointState, topic(m.MEASUREMENT.name, ns), self._on_meas,
                                                 COLLECT_QOS)
 

@@ -12,9 +12,11 @@ from flexsat_ros.tools import report
 from flexsat_ros.model.integrate import (DisturbanceNoise, NonFiniteError, PlantIntegrator,
                                          initial_state, substeps_for)
 from flexsat_ros.model.loop import simulate
-from flexsat_ros.model.spacecraft import Spacecraft, SpacecraftParams
+from flexsat_ros.model.spacecraft import Spacecraft
 
-NOMINAL = SpacecraftParams()
+from nominal import DEFAULTS, NOMINAL  # noqa: E402
+
+TAU_D = DEFAULTS['disturbance_time_constant']
 
 
 def excited_state(N, psi=0.3, psid=0.02, scale=1.0, seed=1):
@@ -54,7 +56,7 @@ def test_matches_radau_with_held_torque(N, Omega, horizon, start):
     sp = NOMINAL.with_(num_modes=N) if Omega is None else NOMINAL.with_(num_modes=N, Omega=Omega)
     sc = Spacecraft(sp)
     T = 0.01
-    integ = PlantIntegrator(sc, T)
+    integ = PlantIntegrator(sc, T, tau_d=TAU_D)
     X = excited_state(N) if start == 'excited' else initial_state(sc, 0.3)
     nseg = int(horizon)
     torques = 20.0 * np.sin(0.7 * np.arange(nseg) + 0.3)
@@ -79,7 +81,7 @@ def test_second_order_in_the_substep():
     ref = radau_reference(sc, X0[:-1], [15.0] * 8, 0.5)
     errs = []
     for n in (2, 4, 8, 16):
-        integ = PlantIntegrator(sc, 0.5, substeps=n)
+        integ = PlantIntegrator(sc, 0.5, tau_d=TAU_D, substeps=n)
         X = X0.copy()
         for _ in range(8):
             X = integ.advance(X, 15.0)
@@ -114,7 +116,7 @@ def test_disturbance_noise_statistics():
         tau, amp = 0.5, 1.0
         a = math.exp(-T / tau)
         noise = DisturbanceNoise(seed=4, amplitude=amp, tau_d=tau, period=T)
-        w = np.array([noise.next() for _ in range(400_000)])
+        w = np.array([noise.at(k) for k in range(400_000)])
         assert abs(np.mean(w)) < 0.05 * noise.scale
         d = np.empty_like(w)
         acc = 0.0
@@ -125,14 +127,14 @@ def test_disturbance_noise_statistics():
         assert np.std(d[int(5 * tau / T):]) == pytest.approx(0.5 * amp, rel=0.05)
     on = DisturbanceNoise(7, 1.0, 0.5, 0.01, block=16)
     mixed = DisturbanceNoise(7, 1.0, 0.5, 0.01, block=16)
-    ref = [on.next() for _ in range(50)]
-    got = [mixed.next(enabled=(k % 3 != 0)) for k in range(50)]
+    ref = [on.at(k) for k in range(50)]
+    got = [mixed.at(k) if k % 3 != 0 else 0.0 for k in range(50)]
     assert got == [0.0 if k % 3 == 0 else r for k, r in enumerate(ref)]
 
 
 def _energy_run(N, Omega, horizon, CI=0.0, T=0.01):
     sc = Spacecraft(NOMINAL.with_(num_modes=N, CI=CI, Omega=Omega))
-    integ = PlantIntegrator(sc, T)
+    integ = PlantIntegrator(sc, T, tau_d=TAU_D)
     X = excited_state(N, psi=0.3, psid=0.05, seed=N)
     E = [sc.energy(X[:-1])]
     for k in range(int(round(horizon / T))):
@@ -181,7 +183,7 @@ def test_substeps_follow_the_fastest_lightly_damped_mode():
 @pytest.mark.parametrize('u,w', [(math.nan, 0.0), (math.inf, 0.0), (-math.inf, 0.0), (0.0, math.nan),
                                  (0.0, math.inf)])
 def test_non_finite_input_is_refused(u, w):
-    integ = PlantIntegrator(Spacecraft(NOMINAL), 0.01)
+    integ = PlantIntegrator(Spacecraft(NOMINAL), 0.01, tau_d=TAU_D)
     X = excited_state(5)
     before = X.copy()
     with pytest.raises(NonFiniteError):
@@ -191,7 +193,7 @@ def test_non_finite_input_is_refused(u, w):
 
 @pytest.mark.parametrize('where', [0, 3, 6, 12])
 def test_non_finite_state_is_refused(where):
-    integ = PlantIntegrator(Spacecraft(NOMINAL), 0.01)
+    integ = PlantIntegrator(Spacecraft(NOMINAL), 0.01, tau_d=TAU_D)
     X = excited_state(5)
     X[where] = math.nan
     with pytest.raises(NonFiniteError):
@@ -203,7 +205,7 @@ def test_non_finite_state_is_refused(where):
 
 @pytest.mark.filterwarnings('ignore::RuntimeWarning')
 def test_divergence_is_reported_not_returned():
-    integ = PlantIntegrator(Spacecraft(NOMINAL), 0.01)
+    integ = PlantIntegrator(Spacecraft(NOMINAL), 0.01, tau_d=TAU_D)
     X = initial_state(integ.sc)
     with pytest.raises(NonFiniteError):
         for _ in range(50):

@@ -18,7 +18,9 @@ from std_srvs.srv import Trigger
 
 from flexsat_ros import interface as m
 from flexsat_ros import params
-from flexsat_ros.model.loop import PlantModel, num_samples, period_ns, simulate
+from flexsat_ros.model.config import period_ns, plant_config
+from flexsat_ros.model.loop import PlantModel, simulate
+from nominal import num_samples
 from rosclient import (Loop, Responder, compare_with_simulate, node_args, plant_status, rel_dev,
                        ros, topic, truth_arrays, wait_exit, write_params)  # noqa: F401 (ros: fixture)
 
@@ -30,10 +32,10 @@ A1 = params.resolve(str(CONFIG / 'A1.yaml'))
 
 def expected_states(values: dict, applied: list[float]) -> np.ndarray:
     """PlantModel's states t_0..t_K when it is stepped with ``applied``."""
-    plant = PlantModel(values)
+    plant = PlantModel(plant_config(values))
     X = [plant.X.copy()]
     for u in applied:
-        plant.step(u)
+        plant.update(plant.t_ns, u)
         X.append(plant.X.copy())
     return np.array(X)
 

@@ -17,9 +17,10 @@ from std_srvs.srv import Trigger
 
 from flexsat_ros import interface as m
 from flexsat_ros import params
-from flexsat_ros.model.adaptive import AdaptiveLaw, Gains
-from flexsat_ros.model.loop import make_generator
-from flexsat_ros.model.reference import closed_form
+from flexsat_ros.model import config
+from flexsat_ros.model.adaptive import AdaptiveLaw
+from flexsat_ros.model.reference import CommandGenerator
+from nominal import closed_form
 from flexsat_ros.tools.processes import ProcessSet, ros_env
 from rosclient import RosClient, node_args, topic, wait_node_ready, write_params
 
@@ -209,8 +210,8 @@ def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
     k_ = np.arange(n)
     psi = 0.01 * np.sin(0.3 * k_)
     psi_dot = 0.02 * np.cos(0.2 * k_)
-    gen = make_generator(A1)
-    v_all = np.array([gen.advance_to(k * T).copy() for k in range(n)])
+    gen = CommandGenerator(config.generator_config(A1))
+    v_all = np.array([gen.update(k * T).copy() for k in range(n)])
     pub_meas = ros.publisher(JointState, topic(m.MEASUREMENT.name, ns))
     pub_ref = ros.publisher(Vector3Stamped, topic(m.REFERENCE.name, ns))
     torque = ros.subscribe(WrenchStamped, topic(m.TORQUE.name, ns))
@@ -218,7 +219,7 @@ def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
     for endpoint in (pub_meas, pub_ref, torque.sub, state.sub):
         ros.wait_matched(endpoint)
 
-    law = AdaptiveLaw(Gains.from_params(A1), A1['ky_hat_initial'], tuple(A1['U_hat_initial']))
+    law = AdaptiveLaw(config.law_config(A1))
     events = {8: ('gamma', 1e-4), 14: ('lam', 60.0), 20: ('Gamma', (0.005, 0.03, 0.01)), 26: 'reset',
               32: ('gamma', 2e-3), 38: ('torque_limit', 2e4)}
     values = dict(A1)
@@ -227,9 +228,9 @@ def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
         for k in range(n):
             event = events.get(k)
             if event is not None:    # what the torque would be without the change
-                shadow = AdaptiveLaw(law.gains, law.ky_hat_initial, law.U_hat_initial)
+                shadow = AdaptiveLaw(config.LawConfig(law.gains, law.cfg.ky_hat_initial, law.cfg.U_hat_initial))
                 shadow.ky_hat, shadow.U_hat, shadow._last = law.ky_hat, list(law.U_hat), law._last
-                u_without = shadow.step(k * T, psi[k], psi_dot[k], v_all[k]).u
+                u_without = shadow.update(k * T, psi[k], psi_dot[k], v_all[k]).u
             if event == 'reset':
                 resp = ros.call(Trigger, f'{ns}/controller/reset_estimates', Trigger.Request())
                 assert resp.success, resp.message
@@ -240,7 +241,7 @@ def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
                 result = ros.set(f'{ns.strip("/")}/controller', name, value)
                 assert result.successful, result.reason
                 values[name] = value
-                law.gains = Gains.from_params(values)
+                law.gains = config.gains(values)
             t = k * T
             v = v_all[k]
             msg_ref = Vector3Stamped()
@@ -251,7 +252,7 @@ def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
             m.set_stamp(msg_meas.header.stamp, t)
             pub_ref.publish(msg_ref)
             pub_meas.publish(msg_meas)
-            expected = law.step(t, psi[k], psi_dot[k], v)
+            expected = law.update(t, psi[k], psi_dot[k], v)
             u = torque.wait_stamp(t, 10.0).wrench.torque.z
             st = state.wait_stamp(t, 10.0)
             deviations.append(abs(u - expected.u) / max(abs(expected.u), 1e-300))
@@ -288,8 +289,8 @@ def test_target_change_starts_a_new_slew(ros, nodes):
     refs = ros.subscribe(Vector3Stamped, topic(m.REFERENCE.name, ns))
     ros.wait_matched(clock)
     ros.wait_matched(refs.sub)
-    gen = make_generator(SLEW)
-    nochange = make_generator(SLEW)
+    gen = CommandGenerator(config.generator_config(SLEW))
+    nochange = CommandGenerator(config.generator_config(SLEW))
     want, want_nochange = [], []
     t_change = None
     try:
@@ -308,10 +309,10 @@ def test_target_change_starts_a_new_slew(ros, nodes):
         stamps = sorted(got)
         assert stamps == [k * dt for k in range(n_ticks + 1)]
         for t in stamps:
-            want.append(gen.advance_to(t).copy())
+            want.append(gen.update(t).copy())
             if t == t_change:
                 gen.set_target(new_target)
-            want_nochange.append(nochange.advance_to(t).copy())
+            want_nochange.append(nochange.update(t).copy())
     finally:
         ros.set('slew/reference', 'target_pitch', SLEW['target_pitch'])
     v = np.array([got[t] for t in stamps])

@@ -110,10 +110,18 @@ def test_check_rejects_with_name_and_range(name, value, why):
 
 def test_range_texts():
     assert BY_NAME['num_modes'].range_text() == 'integer in [1, 100]'
-    assert BY_NAME['hub_inertia'].range_text() == 'finite number in (0, inf)'
-    assert BY_NAME['sigma'].range_text() == 'finite number in [0, inf)'
-    assert BY_NAME['ky_hat_initial'].range_text() == 'finite number in (-inf, inf)'
-    assert BY_NAME['Gamma'].range_text() == '3 numbers, each in (0, inf)'
+    assert BY_NAME['hub_inertia'].range_text() == 'finite number in (0, 1e+09]'
+    assert BY_NAME['sigma'].range_text() == 'finite number in [0, 1e+06]'
+    assert BY_NAME['ky_hat_initial'].range_text() == 'finite number in [-1e+12, 1e+12]'
+    assert BY_NAME['Gamma'].range_text() == '3 numbers, each in [1e-12, 1e+12]'
+
+
+@pytest.mark.parametrize('name, value', [('gamma', 1e-320), ('omega_c', 1e308), ('torque_timeout', 1e-300),
+                                         ('duration', 1e12), ('Gamma', [0.02, 1e-320, 0.04])])
+def test_values_that_break_the_mathematics_are_out_of_range(name, value):
+    """In-range values must keep the law, generator and loop finite: 1/gamma, expm(A1 dt), timeouts."""
+    with pytest.raises(params.ParameterError, match='out of range'):
+        params.check(name, value)
     assert BY_NAME['rate_convention'].range_text() == 'one of divide, multiply, mixed'
 
 

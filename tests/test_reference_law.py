@@ -7,8 +7,9 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from flexsat_ros import params
-from flexsat_ros.model.adaptive import AdaptiveLaw, Gains
-from flexsat_ros.model.reference import CommandGenerator, closed_form, generator_matrix
+from flexsat_ros.model import config
+from flexsat_ros.model.reference import generator_matrix
+from nominal import closed_form, gains, generator, law as make_law_of
 
 W = 0.07
 SEC = 1_000_000_000
@@ -22,9 +23,9 @@ def test_generator_matrix_is_eq_6():
 
 def test_critically_damped_by_hand():
     """zeta = 1: v2 = psi* (1 - (1 + w t) e^(-w t)), v3 = psi* w^2 t e^(-w t)."""
-    gen = CommandGenerator(1.0, W, 1.0)
+    gen = generator(1.0, W, 1.0)
     for t in (0.5, 10.0, 37.25, 100.0, 200.0):
-        v = gen.advance_to(int(round(t * SEC)))
+        v = gen.update(int(round(t * SEC)))
         assert v[0] == 1.0
         assert v[1] == pytest.approx(1 - (1 + W * t) * math.exp(-W * t), rel=1e-11, abs=1e-15)
         assert v[2] == pytest.approx(W * W * t * math.exp(-W * t), rel=1e-11)
@@ -45,47 +46,47 @@ def test_closed_form_solves_the_generator_ode(zeta):
 
 @pytest.mark.parametrize('zeta', [1.0, 0.4, 2.5])
 def test_generator_matches_closed_form(zeta):
-    gen = CommandGenerator(zeta, W, 1.0)
+    gen = generator(zeta, W, 1.0)
     period = 10_000_000          # 100 Hz
     for k in range(1, 20001):
-        v = gen.advance_to(k * period)
+        v = gen.update(k * period)
         if k % 2500 == 0:
             np.testing.assert_allclose(v, closed_form(k * period * 1e-9, zeta, W, 1.0), rtol=1e-9,
                                        atol=1e-12)
     # one jump to 200 s gives the same state as 20000 periods
-    jump = CommandGenerator(zeta, W, 1.0).advance_to(200 * SEC)
+    jump = generator(zeta, W, 1.0).update(200 * SEC)
     np.testing.assert_allclose(v, jump, rtol=1e-10, atol=1e-13)
 
 
 def test_target_change_is_a_fresh_maneuver():
-    gen = CommandGenerator(1.0, W, 1.0)
-    v_mid = gen.advance_to(40 * SEC).copy()
+    gen = generator(1.0, W, 1.0)
+    v_mid = gen.update(40 * SEC).copy()
     gen.set_target(-0.5)
     assert gen.v[0] == -0.5 and gen.v[1] == v_mid[1] and gen.v[2] == v_mid[2]
     for t in (41.0, 60.0, 200.0):
-        v = gen.advance_to(int(t * SEC))
+        v = gen.update(int(t * SEC))
         np.testing.assert_allclose(v, closed_form(t - 40.0, 1.0, W, -0.5, v_mid[1], v_mid[2]), rtol=1e-9,
                                    atol=1e-12)
-    fresh = CommandGenerator(1.0, W, -0.5)
+    fresh = generator(1.0, W, -0.5)
     fresh.v = np.array([-0.5, v_mid[1], v_mid[2]])
-    np.testing.assert_allclose(fresh.advance_to(160 * SEC), v, rtol=1e-11, atol=1e-14)
+    np.testing.assert_allclose(fresh.update(160 * SEC), v, rtol=1e-11, atol=1e-14)
 
 
 def test_shape_change_applies_from_now():
-    gen = CommandGenerator(1.0, W, 1.0)
-    v_mid = gen.advance_to(30 * SEC).copy()
+    gen = generator(1.0, W, 1.0)
+    v_mid = gen.update(30 * SEC).copy()
     gen.set_shape(0.5, 0.2)
-    v = gen.advance_to(50 * SEC)
+    v = gen.update(50 * SEC)
     np.testing.assert_allclose(v, closed_form(20.0, 0.5, 0.2, 1.0, v_mid[1], v_mid[2]), rtol=1e-9,
                                atol=1e-12)
 
 
 def test_advance_to_backwards_raises():
-    gen = CommandGenerator(1.0, W, 1.0)
-    v = gen.advance_to(5 * SEC).copy()
-    np.testing.assert_array_equal(gen.advance_to(5 * SEC), v)   # same time: unchanged
+    gen = generator(1.0, W, 1.0)
+    v = gen.update(5 * SEC).copy()
+    np.testing.assert_array_equal(gen.update(5 * SEC), v)   # same time: unchanged
     with pytest.raises(ValueError):
-        gen.advance_to(5 * SEC - 1)
+        gen.update(5 * SEC - 1)
     np.testing.assert_array_equal(gen.v, v)
     assert gen.t_ns == 5 * SEC
 
@@ -100,7 +101,7 @@ SAMPLES = [(0, 0.2, 0.2, (1.0, 0.05, 0.3)),
 
 
 def make_law(convention='divide', sigma=0.0, **kw):
-    return AdaptiveLaw(Gains(lam=LAM, gamma=GAMMA, Gamma=GAMMAS, sigma=sigma, rate_convention=convention,
+    return make_law_of(gains(lam=LAM, gamma=GAMMA, Gamma=GAMMAS, sigma=sigma, rate_convention=convention,
                              **kw), KY0, U0)
 
 
@@ -135,10 +136,10 @@ def test_divide_by_hand_literal():
     """e0 = (0.2 - 0.3) + 2 (0.2 - 0.05) = 0.2, u0 = -20 (0.2) + 1 + 0.1 + 0.9 = -2;
     after 0.1 s: ky = -20 - 0.2^2 / 0.5 (0.1) = -20.008, U = U0 - 0.2 v0 / Gamma (0.1)."""
     law = make_law()
-    out0 = law.step(*SAMPLES[0])
+    out0 = law.update(*SAMPLES[0])
     assert out0.e == pytest.approx(0.2, abs=1e-15)
     assert out0.u == pytest.approx(-2.0, abs=1e-14)
-    out1 = law.step(*SAMPLES[1])
+    out1 = law.update(*SAMPLES[1])
     assert out1.ky_hat == pytest.approx(-20.008, abs=1e-13)
     np.testing.assert_allclose(out1.U_hat, (0.92, 1.9995, 2.9985), atol=1e-13)
     e1 = (0.1 - 0.2) + 2 * (0.25 - 0.1)
@@ -151,7 +152,7 @@ def test_divide_by_hand_literal():
 def test_law_matches_hand_computation(convention, sigma):
     law = make_law(convention, sigma)
     for (t_ns, psi, psid, v), (u, e, ky, U) in zip(SAMPLES, hand_law(convention, sigma)):
-        out = law.step(t_ns, psi, psid, v)
+        out = law.update(t_ns, psi, psid, v)
         assert out.e == pytest.approx(e, rel=1e-14, abs=1e-15)
         assert out.ky_hat == pytest.approx(ky, rel=1e-13)
         np.testing.assert_allclose(out.U_hat, U, rtol=1e-13)
@@ -165,52 +166,52 @@ def test_conventions_differ():
     us = {}
     for c in ('divide', 'multiply', 'mixed'):
         law = make_law(c)
-        us[c] = [law.step(*s).u for s in SAMPLES][1]
+        us[c] = [law.update(*s).u for s in SAMPLES][1]
     assert len({round(u, 12) for u in us.values()}) == 3
-    assert Gains(rate_convention='multiply', gamma=0.01, Gamma=(0.02, 0.03, 0.04)).rate_weights() == \
+    assert gains(rate_convention='multiply', gamma=0.01, Gamma=(0.02, 0.03, 0.04)).rate_weights() == \
         (0.01, 0.02, 0.03, 0.04)
-    np.testing.assert_allclose(Gains(rate_convention='mixed').rate_weights(), (100.0, 0.02, 0.03, 0.04))
-    np.testing.assert_allclose(Gains(rate_convention='divide').rate_weights(), (100.0, 50.0, 100 / 3, 25.0))
+    np.testing.assert_allclose(gains(rate_convention='mixed').rate_weights(), (100.0, 0.02, 0.03, 0.04))
+    np.testing.assert_allclose(gains(rate_convention='divide').rate_weights(), (100.0, 50.0, 100 / 3, 25.0))
 
 
 def test_sigma_leakage_is_exact_for_long_steps():
     """With e = 0 held, sigma modification decays each estimate as exp(-a sigma dt), even for a sigma dt > 1
     where an Euler step would overshoot through zero."""
-    law = AdaptiveLaw(Gains(lam=1.0, gamma=0.1, Gamma=(0.1, 0.2, 0.5), sigma=0.5), -100.0, (1.0, 1.0, 1.0))
-    law.step(0, 0.0, 0.0, (0.0, 0.0, 0.0))
-    out = law.step(SEC, 0.0, 0.0, (0.0, 0.0, 0.0))         # a sigma dt = 5, 5, 2.5, 1
+    law = make_law_of(gains(lam=1.0, gamma=0.1, Gamma=(0.1, 0.2, 0.5), sigma=0.5), -100.0, (1.0, 1.0, 1.0))
+    law.update(0, 0.0, 0.0, (0.0, 0.0, 0.0))
+    out = law.update(SEC, 0.0, 0.0, (0.0, 0.0, 0.0))         # a sigma dt = 5, 5, 2.5, 1
     assert out.e == 0.0
     assert out.ky_hat == pytest.approx(-100.0 * math.exp(-5.0), rel=1e-12)
     np.testing.assert_allclose(out.U_hat, [math.exp(-0.5 / g) for g in (0.1, 0.2, 0.5)], rtol=1e-12)
     # a sigma dt = 50: the estimate is gone (to round-off of its start value), not flipped in sign
-    law = AdaptiveLaw(Gains(lam=1.0, gamma=0.01, sigma=0.5), -100.0, (1.0, 1.0, 1.0))
-    law.step(0, 0.0, 0.0, (0.0, 0.0, 0.0))
-    out = law.step(SEC, 0.0, 0.0, (0.0, 0.0, 0.0))
+    law = make_law_of(gains(lam=1.0, gamma=0.01, sigma=0.5), -100.0, (1.0, 1.0, 1.0))
+    law.update(0, 0.0, 0.0, (0.0, 0.0, 0.0))
+    out = law.update(SEC, 0.0, 0.0, (0.0, 0.0, 0.0))
     assert -1e-12 <= out.ky_hat <= 0.0
 
 
 def test_torque_limit_clamps_and_flags():
     law = make_law(torque_limit=1.5)
-    out = law.step(*SAMPLES[0])
+    out = law.update(*SAMPLES[0])
     assert out.u_unlimited == pytest.approx(-2.0)
     assert out.u == -1.5 and out.saturated
-    law = AdaptiveLaw(Gains(lam=1.0, torque_limit=3.0), 10.0, (0.0, 0.0, 0.0))
-    out = law.step(0, 0.5, 0.0, (1.0, 0.0, 0.0))    # e = 0.5, u = 5
+    law = make_law_of(gains(lam=1.0, torque_limit=3.0), 10.0, (0.0, 0.0, 0.0))
+    out = law.update(0, 0.5, 0.0, (1.0, 0.0, 0.0))    # e = 0.5, u = 5
     assert out.u == 3.0 and out.saturated and out.u_unlimited == pytest.approx(5.0)
-    out = law.step(0, 0.2, 0.0, (1.0, 0.0, 0.0))    # u = 2: inside
+    out = law.update(0, 0.2, 0.0, (1.0, 0.0, 0.0))    # u = 2: inside
     assert out.u == pytest.approx(2.0) and not out.saturated
-    out = AdaptiveLaw(Gains(torque_limit=0.0), 1e9, (0, 0, 0)).step(0, 1.0, 0.0, (1, 0, 0))
+    out = make_law_of(gains(torque_limit=0.0), 1e9, (0, 0, 0)).update(0, 1.0, 0.0, (1, 0, 0))
     assert not out.saturated and out.u == pytest.approx(1e9 * 100.0)    # 0: no limit
 
 
 def test_freeze_keeps_estimates():
     law = make_law(adaptation_enabled=False)
-    outs = [law.step(*s) for s in SAMPLES]
+    outs = [law.update(*s) for s in SAMPLES]
     assert all(o.ky_hat == KY0 and o.U_hat == U0 for o in outs)
     # re-enabled: adapts over the interval since the last sample only
     law.gains = dataclasses.replace(law.gains, adaptation_enabled=True)
     t3 = 400_000_000
-    out = law.step(t3, 0.3, 0.0, (1.0, 0.3, 0.0))
+    out = law.update(t3, 0.3, 0.0, (1.0, 0.3, 0.0))
     e2 = (-0.1 - 0.1) + LAM * (0.3 - 0.2)
     assert out.ky_hat == pytest.approx(KY0 - e2 * e2 / GAMMA * 0.15, rel=1e-13)
 
@@ -218,23 +219,23 @@ def test_freeze_keeps_estimates():
 def test_reset_restores_initial_values_and_history():
     law = make_law()
     for s in SAMPLES:
-        law.step(*s)
+        law.update(*s)
     assert law.ky_hat != KY0
     law.reset()
     assert law.ky_hat == KY0 and list(law.U_hat) == list(U0)
-    out = law.step(500_000_000, 0.2, 0.2, (1.0, 0.05, 0.3))   # no previous sample: no adaptation
+    out = law.update(500_000_000, 0.2, 0.2, (1.0, 0.05, 0.3))   # no previous sample: no adaptation
     assert out.ky_hat == KY0 and out.u == pytest.approx(-2.0, abs=1e-14)
     # and time may restart after a reset
-    assert law.step(600_000_000, 0.2, 0.2, (1.0, 0.05, 0.3)).ky_hat < KY0
+    assert law.update(600_000_000, 0.2, 0.2, (1.0, 0.05, 0.3)).ky_hat < KY0
 
 
 def test_gain_change_shows_in_the_next_torque():
     ref = make_law()
     law = make_law()
-    ref.step(*SAMPLES[0])
-    law.step(*SAMPLES[0])
+    ref.update(*SAMPLES[0])
+    law.update(*SAMPLES[0])
     law.gains = dataclasses.replace(law.gains, lam=5.0, gamma=0.25)
-    out = law.step(*SAMPLES[1])
+    out = law.update(*SAMPLES[1])
     t, psi, psid, v = SAMPLES[1]
     # the interval just ended is adapted with the new gamma (gains in force now); e uses the new lam
     ky = KY0 - 0.2 ** 2 / 0.25 * 0.1
@@ -243,20 +244,20 @@ def test_gain_change_shows_in_the_next_torque():
     assert out.ky_hat == pytest.approx(ky, rel=1e-13)
     assert out.e == pytest.approx(e, rel=1e-14)
     assert out.u == pytest.approx(ky * e + sum(U[i] * v[i] for i in range(3)), rel=1e-12)
-    assert out.u != pytest.approx(ref.step(*SAMPLES[1]).u, rel=1e-3)
+    assert out.u != pytest.approx(ref.update(*SAMPLES[1]).u, rel=1e-3)
 
 
 def test_sample_time_going_back_raises():
     law = make_law()
-    law.step(*SAMPLES[1])
+    law.update(*SAMPLES[1])
     with pytest.raises(ValueError):
-        law.step(*SAMPLES[0])
-    same = law.step(*SAMPLES[1])            # same time: allowed, nothing to adapt
+        law.update(*SAMPLES[0])
+    same = law.update(*SAMPLES[1])            # same time: allowed, nothing to adapt
     assert same.ky_hat == KY0
 
 
 def test_gains_from_params_defaults():
-    g = Gains.from_params(params.defaults())
+    g = config.gains(params.defaults())
     assert (g.lam, g.gamma, g.Gamma, g.sigma, g.rate_convention) == (100.0, 0.01, (0.02, 0.03, 0.04), 0.0,
                                                                      'divide')
     assert g.torque_limit == 0.0 and g.adaptation_enabled

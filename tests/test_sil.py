@@ -10,7 +10,7 @@ import time
 import pytest
 
 from flexsat_ros import bag, params
-from flexsat_ros.model.loop import num_samples
+from nominal import num_samples
 from flexsat_ros.tools.processes import ManagedProcess
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -81,7 +81,7 @@ def test_sil_bad_parameter_is_one_line(tmp_path):
     run = run_cli('sil', '-p', 'gamma:=-1.0', '--bag', str(tmp_path / 'x'))
     assert run.returncode == 2
     assert run.stderr.strip() == ('flexsat sil: error: gamma: -1.0 is out of range; accepted: finite '
-                                  'number in (0, inf)')
+                                  'number in [1e-12, 1e+12]')
 
 
 def test_sil_ctrl_c_stops_every_process_and_keeps_the_bag(tmp_path):

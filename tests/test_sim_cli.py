@@ -12,7 +12,10 @@ import pytest
 from flexsat_ros import params
 from flexsat_ros.tools import report
 from flexsat_ros.model.integrate import NonFiniteError
-from flexsat_ros.model.loop import num_samples, period_ns, simulate
+from flexsat_ros.model import ValidityError
+from flexsat_ros.model.config import period_ns
+from flexsat_ros.model.loop import simulate
+from nominal import num_samples
 
 REPO = Path(__file__).resolve().parents[1]
 JSON_KEYS = ('max_abs_torque', 'max_abs_tip_deflection', 'max_abs_tracking_error', 'max_abs_pitch_error',
@@ -81,7 +84,7 @@ def test_sample_rate_stability_limit():
     below about 50 Hz. A loop with an extra sample of delay, or a continuous-time plant, would not show this."""
     _, m = run_a1(rate_hz=60.0)
     assert m['max_abs_torque'] == pytest.approx(21.63, rel=0.02)
-    with pytest.raises(NonFiniteError):
+    with pytest.raises(ValidityError, match='validity bound'):     # |tip| > 0.2 Lb comes first
         run_a1(rate_hz=45.0, duration=30.0)
 
 
@@ -137,12 +140,12 @@ BAD = [
     (['-p', 'no_such_parameter:=1'], 'no_such_parameter', 'unknown'),
     (['-p', 'num_modes:=five'], 'num_modes', 'integer in [1, 100]'),
     (['-p', 'num_modes:=2.5'], 'num_modes', 'integer in [1, 100]'),
-    (['-p', 'lam:=true'], 'lam', '(0, inf)'),
+    (['-p', 'lam:=true'], 'lam', '(0, 1e+06]'),
     (['-p', 'num_modes:=0'], 'num_modes', 'integer in [1, 100]'),
-    (['-p', 'hub_inertia:=-1.0'], 'hub_inertia', '(0, inf)'),
-    (['-p', 'hub_inertia:=0'], 'hub_inertia', '(0, inf)'),
-    (['-p', 'damping_coefficient:=-5'], 'damping_coefficient', '[0, inf)'),
-    (['-p', 'lam:=.nan'], 'lam', '(0, inf)'),
+    (['-p', 'hub_inertia:=-1.0'], 'hub_inertia', '(0, 1e+09]'),
+    (['-p', 'hub_inertia:=0'], 'hub_inertia', '(0, 1e+09]'),
+    (['-p', 'damping_coefficient:=-5'], 'damping_coefficient', '[0, 1e+09]'),
+    (['-p', 'lam:=.nan'], 'lam', '(0, 1e+06]'),
     (['-p', 'ky_hat_initial:=-.inf'], 'ky_hat_initial', 'finite'),
     (['-p', 'Gamma:=[0.1, .nan, 0.2]'], 'Gamma', '3 numbers'),
     (['-p', 'Gamma:=[0.1, 0.2]'], 'Gamma', '3 numbers'),

@@ -16,7 +16,7 @@ import scipy.linalg
 from flexsat_ros.model.spacecraft import (Spacecraft, SpacecraftParams, _phi, modal_integrals,
                                           orbit_rate, tip_shape)
 
-NOMINAL = SpacecraftParams()
+from nominal import NOMINAL, mass_matrix_direct  # noqa: E402
 
 
 # --- the admissible functions, written again from eq. (46) ------------------------------------------------
@@ -142,7 +142,7 @@ def test_mass_matrix_rank_one_equals_direct(N):
     for _ in range(3):
         p = rng.normal(size=N) * 0.1
         M = sc.mass_matrix(p)
-        np.testing.assert_allclose(M, sc.mass_matrix_direct(p), rtol=1e-13)
+        np.testing.assert_allclose(M, mass_matrix_direct(sc, p), rtol=1e-13)
         D = M - sc.mass_matrix(np.zeros(N))
         assert np.count_nonzero(np.abs(D) > 1e-15) == 1
         assert D[0, 0] == pytest.approx(p @ sc.Mpp @ p, rel=1e-13)

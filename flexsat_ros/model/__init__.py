@@ -1,0 +1,13 @@
+"""The pure model: spacecraft, integrator, command generator, adaptive law and the discrete loop.
+
+Plain numpy/scipy, no ROS import; built from the typed configs of model.config. Plant, law and generator
+share one shape: ``reset()`` and ``update(t_ns, ...)`` at integer-nanosecond sample times.
+"""
+
+
+class NonFiniteError(ValueError):
+    """A non-finite number offered to the model, or one it would have produced (refused, state kept)."""
+
+
+class ValidityError(ValueError):
+    """The plant left the model's stated validity (e.g. |tip deflection| beyond its bound)."""

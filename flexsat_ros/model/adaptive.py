@@ -14,28 +14,28 @@ Discrete use, as a sampled controller runs it: at sample t_k the estimates are f
 previous sample over dt = t_k - t_(k-1), with e and v held at their previous values (exact for the linear
 sigma leakage), using the gains in force now; then u_k is computed. So a gain change shows in the very next
 torque. An optional |u| limit clamps the output and flags saturation.
+
+Never non-finite: an adaptation step that would give a non-finite estimate is refused (the previous
+estimates are kept and ``refused`` counts it), and a sample whose torque would be non-finite raises
+NonFiniteError with the law's state unchanged. Inputs are checked where they enter (the nodes).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+
+from . import NonFiniteError
 
 
-@dataclass
+@dataclass(frozen=True)
 class Gains:
-    lam: float = 100.0
-    gamma: float = 0.01
-    Gamma: tuple = (0.02, 0.03, 0.04)
-    sigma: float = 0.0
-    rate_convention: str = 'divide'
-    torque_limit: float = 0.0          # 0: no limit
-    adaptation_enabled: bool = True
-
-    @classmethod
-    def from_params(cls, values: dict) -> 'Gains':
-        return cls(lam=values['lam'], gamma=values['gamma'], Gamma=tuple(values['Gamma']),
-                   sigma=values['sigma'], rate_convention=values['rate_convention'],
-                   torque_limit=values['torque_limit'], adaptation_enabled=values['adaptation_enabled'])
+    lam: float
+    gamma: float
+    Gamma: tuple
+    sigma: float
+    rate_convention: str               # 'divide', 'multiply' or 'mixed'
+    torque_limit: float                # 0: no limit
+    adaptation_enabled: bool
 
     def rate_weights(self) -> tuple[float, float, float, float]:
         """The factors multiplying -(e^2 + sigma ky_hat) and -(e v_i + sigma U_hat_i)."""
@@ -57,19 +57,21 @@ class ControlOutput:
     U_hat: tuple
 
 
-@dataclass
 class AdaptiveLaw:
-    gains: Gains = field(default_factory=Gains)
-    ky_hat_initial: float = -1e5
-    U_hat_initial: tuple = (0.0, 0.0, 0.0)
+    """The law and its state (ky_hat, U_hat, the previous sample); ``cfg`` is a model.config.LawConfig.
 
-    def __post_init__(self):
+    ``gains`` and ``cfg`` may be replaced between samples (live parameter changes)."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.gains = cfg.gains
+        self.refused = 0           # adaptation steps refused for a non-finite result
         self.reset()
 
     def reset(self) -> None:
         """Estimates back to their initial values; the next sample starts a fresh history."""
-        self.ky_hat = float(self.ky_hat_initial)
-        self.U_hat = [float(x) for x in self.U_hat_initial]
+        self.ky_hat = float(self.cfg.ky_hat_initial)
+        self.U_hat = [float(x) for x in self.cfg.U_hat_initial]
         self._last = None          # (t_ns, e, v) of the previous sample
 
     def error(self, psi: float, psi_dot: float, v) -> float:
@@ -87,20 +89,30 @@ class AdaptiveLaw:
             # theta' = -a (drive + sigma theta): exact with drive held, phi1(z) = expm1(z)/z.
             phi1 = math.expm1(z) / z if z != 0.0 else 1.0
             theta[i] += -a * (drives[i] + g.sigma * theta[i]) * dt * phi1
+        if not all(map(math.isfinite, theta)):
+            self.refused += 1
+            return
         self.ky_hat = theta[0]
         self.U_hat = theta[1:]
 
-    def step(self, t_ns: int, psi: float, psi_dot: float, v) -> ControlOutput:
+    def update(self, t_ns: int, psi: float, psi_dot: float, v) -> ControlOutput:
         """Control for the sample at t_ns (integer ns; samples must not go back in time)."""
         if self._last is not None:
             t_prev, e_prev, v_prev = self._last
             if t_ns < t_prev:
                 raise ValueError(f'sample time went back ({t_ns} < {t_prev} ns)')
-            if self.gains.adaptation_enabled and t_ns > t_prev:
-                self._adapt((t_ns - t_prev) * 1e-9, e_prev, v_prev)
         v = (float(v[0]), float(v[1]), float(v[2]))
         e = self.error(psi, psi_dot, v)
+        if not math.isfinite(e):
+            raise NonFiniteError(f'non-finite tracking error at t = {t_ns * 1e-9:.3f} s')
+        kept = (self.ky_hat, self.U_hat)
+        if self._last is not None and self.gains.adaptation_enabled and t_ns > t_prev:
+            self._adapt((t_ns - t_prev) * 1e-9, e_prev, v_prev)
         u_free = self.ky_hat * e + self.U_hat[0] * v[0] + self.U_hat[1] * v[1] + self.U_hat[2] * v[2]
+        if not math.isfinite(u_free):
+            self.ky_hat, self.U_hat = kept
+            raise NonFiniteError(f'non-finite torque at t = {t_ns * 1e-9:.3f} s (ky_hat = {self.ky_hat:g}, '
+                                 f'e = {e:g}): sample refused')
         limit = self.gains.torque_limit
         u = u_free
         saturated = limit > 0.0 and abs(u_free) > limit

@@ -19,11 +19,10 @@ import math
 import numpy as np
 import scipy.linalg
 
+from . import NonFiniteError
 from .spacecraft import Spacecraft
 
-
-class NonFiniteError(ValueError):
-    """A non-finite number offered to the integrator (or produced by it)."""
+__all__ = ['NonFiniteError', 'PlantIntegrator', 'DisturbanceNoise', 'initial_state', 'substeps_for']
 
 
 # Substep size: at most this many radians of the fastest lightly damped oscillation per substep.
@@ -37,7 +36,7 @@ def substeps_for(sc: Spacecraft, period: float) -> int:
 class PlantIntegrator:
     """One-period plant advance for a fixed spacecraft, period and disturbance time constant."""
 
-    def __init__(self, sc: Spacecraft, period: float, tau_d: float = 0.5, substeps: int | None = None):
+    def __init__(self, sc: Spacecraft, period: float, tau_d: float, substeps: int | None = None):
         self.sc = sc
         self.period = period
         self.substeps = substeps or substeps_for(sc, period)
@@ -97,21 +96,10 @@ class PlantIntegrator:
                        self._xa[:2 * N + 3], self._xa[1:N + 1], self._xa[N + 2:2 * N + 2],
                        buf[n_X + 4:], self._dbuf[2:])
 
-    def _g(self, X: np.ndarray, u: float) -> tuple[float, float, float]:
+    def _g(self, X, x, p, pd, u):
         """The nonlinear generalized force of eq. (2) beyond the linear model (13), as
-        g = [g_psi, beta Mpp p + gm m_psip]: returns (g_psi, gm, beta)."""
-        N = self._N
-        return self._g_fast(X, X[:2 * N + 3], X[1:N + 1], X[N + 2:2 * N + 2], u)
-
-    def g(self, X: np.ndarray, u: float) -> np.ndarray:
-        """g(X, u) as a vector of generalized forces (for checks; advance uses the factored form)."""
-        g_psi, gm, beta = self._g(X, u)
-        N = self._N
-        return np.concatenate(((g_psi,), beta * (self.sc.Mpp @ X[1:N + 1]) + gm * self.sc.m_psip))
-
-    def _g_fast(self, X, x, p, pd, u):
-        """_g on preallocated views (x = X[:2N+3], p and pd its p and p_dot parts), so a substep allocates
-        and slices nothing; ndarray.dot calls the same BLAS routines as @ with less overhead."""
+        g = [g_psi, beta Mpp p + gm m_psip]; returns (g_psi, gm, beta). Works on preallocated views
+        (x = X[:2N+3], p and pd its p and p_dot parts), so a substep allocates and slices nothing."""
         N = self._N
         r = self._r
         self._R.dot(x, r)
@@ -140,7 +128,7 @@ class PlantIntegrator:
             raise NonFiniteError('non-finite plant state')
         n_X, buf, dbuf, xa, corr = self._n_X, self._buf, self._dbuf, self._xa, self._corr
         bx, bp, bpd, ax, ap, apd, bbeta, dbeta = self._views
-        W, V, g, multiply = self._W, self._V, self._g_fast, np.multiply
+        W, V, g, multiply = self._W, self._V, self._g, np.multiply
         buf[:n_X] = X
         buf[n_X] = u
         buf[n_X + 1] = w
@@ -172,8 +160,8 @@ def initial_state(sc: Spacecraft, psi0: float = 0.0) -> np.ndarray:
 
 class DisturbanceNoise:
     """The noise w_k driving d: one Gaussian sample per period, scaled so that d has a stationary
-    standard deviation of amplitude / 2 whatever the period. Drawn every period even while disabled, so a
-    run's realization depends on time only."""
+    standard deviation of amplitude / 2 whatever the period. w_k depends on k alone (drawn in blocks
+    from the seed), so a run's realization depends on time only, enabled or not."""
 
     def __init__(self, seed: int, amplitude: float, tau_d: float, period: float, block: int = 4096):
         a = math.exp(-period / tau_d)
@@ -181,12 +169,11 @@ class DisturbanceNoise:
         self._rng = np.random.Generator(np.random.PCG64(seed))
         self._block = block
         self._buf = np.empty(0)
-        self._i = 0
+        self._start = 0            # k of self._buf[0]
 
-    def next(self, enabled: bool = True) -> float:
-        if self._i >= len(self._buf):
+    def at(self, k: int) -> float:
+        """w_k, for k not below the current block (samples are taken in time order)."""
+        while k >= self._start + len(self._buf):
+            self._start += len(self._buf)
             self._buf = self._rng.standard_normal(self._block) * self.scale
-            self._i = 0
-        value = float(self._buf[self._i])
-        self._i += 1
-        return value if enabled else 0.0
+        return float(self._buf[k - self._start])

@@ -2,44 +2,50 @@
 
 At each sample t_k = k T (integer ns): the plant's measured psi, psi_dot and the generator's v(t_k) go to
 the adaptive law, which returns u_k; the plant advances to t_(k+1) with u_k held and the disturbance noise
-w_k held. The plant, reference and controller nodes run exactly these calls in this order, so a lockstep
+w_k held. The plant, reference and controller nodes make exactly these calls in this order, so a lockstep
 ROS run reproduces this loop to round-off.
+
+Plant, law and generator share one shape: ``reset()``, and ``update(t_ns, ...)`` for the sample at t_ns.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from .adaptive import AdaptiveLaw, Gains
+from . import ValidityError
+from .adaptive import AdaptiveLaw
+from .config import LoopConfig, PlantConfig, loop_config
 from .integrate import DisturbanceNoise, PlantIntegrator, initial_state
 from .reference import CommandGenerator
-from .spacecraft import Spacecraft, SpacecraftParams
-
-
-def period_ns(rate_hz: float) -> int:
-    """The sample period in integer nanoseconds: the one time grid every part shares."""
-    return int(round(1e9 / rate_hz))
-
-
-def num_samples(values: dict) -> int:
-    """Controls computed in a run: t_k = k T for k < K, the run ends at t_K >= duration."""
-    T = period_ns(values['rate_hz'])
-    return int(-(-int(round(values['duration'] * 1e9)) // T))
+from .spacecraft import Spacecraft
 
 
 class PlantModel:
-    """The plant as the plant node owns it: spacecraft, integrator, disturbance and state."""
+    """The plant as the plant node owns it: spacecraft, integrator, actuator, disturbance and state.
 
-    def __init__(self, values: dict):
-        self.sc = Spacecraft(SpacecraftParams.from_params(values))
-        self.T_ns = period_ns(values['rate_hz'])
-        self.integrator = PlantIntegrator(self.sc, self.T_ns * 1e-9, values['disturbance_time_constant'])
-        self.noise = DisturbanceNoise(values['disturbance_seed'], values['disturbance_amplitude'],
-                                      values['disturbance_time_constant'], self.T_ns * 1e-9)
-        self.disturbance_enabled = values['disturbance_enabled']
+    An update that would make the state non-finite or leave the model's validity raises (NonFiniteError,
+    ValidityError) and leaves the state as it was, so the caller may still apply another torque."""
+
+    def __init__(self, cfg: PlantConfig):
+        self.cfg = cfg
+        self.sc = Spacecraft(cfg.spacecraft)
+        self.N = self.sc.N
+        self.T_ns = cfg.T_ns
+        self.integrator = PlantIntegrator(self.sc, self.T_ns * 1e-9, cfg.tau_d)
+        self.disturbance_enabled = cfg.disturbance_enabled
+        self.actuator_torque_limit = cfg.actuator_torque_limit
+        self.tip_bound = cfg.validity_tip_ratio * cfg.spacecraft.Lb
+        self._binned: dict[int, PlantIntegrator] = {}
+        self.reset()
+
+    def reset(self) -> None:
+        """At rest at t = 0, the disturbance noise from its seed again."""
+        c = self.cfg
         self.X = initial_state(self.sc)
         self.k = 0
+        self.noise = DisturbanceNoise(c.disturbance_seed, c.disturbance_amplitude, c.tau_d, self.T_ns * 1e-9)
 
     @property
     def t_ns(self) -> int:
@@ -47,21 +53,54 @@ class PlantModel:
 
     def measurement(self) -> tuple[float, float]:
         """(psi, psi_dot): all a bus measures."""
-        return float(self.X[0]), float(self.X[self.sc.N + 1])
+        return self.X.item(0), self.X.item(self.N + 1)
 
-    def step(self, u: float) -> None:
-        """Hold u over [t_k, t_(k+1)) and advance."""
-        w = self.noise.next(self.disturbance_enabled)
-        self.X = self.integrator.advance(self.X, u, w)
+    def actuate(self, u: float) -> tuple[float, bool]:
+        """The torque the actuator applies for a commanded u, and whether it saturated."""
+        limit = self.actuator_torque_limit
+        if limit > 0.0 and abs(u) > limit:
+            return math.copysign(limit, u), True
+        return u, False
+
+    def update(self, t_ns: int, u: float) -> float:
+        """Hold u (through the actuator) over [t_ns, t_ns + T), t_ns the current sample; the torque applied."""
+        u_a = self.actuate(u)[0]
+        self._commit(t_ns, self.integrator.advance(self.X, u_a, self._w()))
+        return u_a
+
+    def update_binned(self, t_ns: int, u_bins: list[float]) -> None:
+        """Advance one period split into len(u_bins) equal sub-intervals, each with its own torque."""
+        n = len(u_bins)
+        if n not in self._binned:
+            self._binned[n] = PlantIntegrator(self.sc, self.T_ns * 1e-9 / n, self.cfg.tau_d,
+                                              substeps=max(1, self.integrator.substeps // n))
+        integ, w, X = self._binned[n], self._w(), self.X
+        for u in u_bins:
+            X = integ.advance(X, self.actuate(u)[0], w)
+        self._commit(t_ns, X)
+
+    def _w(self) -> float:
+        return self.noise.at(self.k) if self.disturbance_enabled else 0.0
+
+    def _commit(self, t_ns: int, X: np.ndarray) -> None:
+        if t_ns != self.t_ns:
+            raise ValueError(f'plant is at t = {self.t_ns} ns, asked to update from {t_ns} ns')
+        tip = float(self.sc.tip @ X[1:self.N + 1])
+        if abs(tip) > self.tip_bound:
+            raise ValidityError(f'diverged: |tip deflection| {abs(tip):.4g} m > {self.tip_bound:g} m '
+                                f'(validity bound) at t = {(t_ns + self.T_ns) * 1e-9:.3f} s')
+        self.X = X
         self.k += 1
 
 
-def make_generator(values: dict) -> CommandGenerator:
-    return CommandGenerator(values['zeta_c'], values['omega_c'], values['target_pitch'])
-
-
-def make_law(values: dict) -> AdaptiveLaw:
-    return AdaptiveLaw(Gains.from_params(values), values['ky_hat_initial'], tuple(values['U_hat_initial']))
+def bin_arrivals(u_held: float, arrivals: list[tuple[float, float]], n_bins: int) -> list[float]:
+    """Torques of n_bins equal sub-intervals of a period: each arrival (fraction of the period, u) takes
+    effect from the first bin boundary after it; before the first one u_held is in force."""
+    u_bins = [u_held] * n_bins
+    for fraction, u in arrivals:
+        first = max(math.ceil(fraction * n_bins), 0)
+        u_bins[first:] = [u] * (n_bins - first)
+    return u_bins
 
 
 @dataclass
@@ -81,32 +120,36 @@ class LoopResult:
 
 
 def simulate(values: dict) -> LoopResult:
-    plant = PlantModel(values)
-    gen = make_generator(values)
-    law = make_law(values)
-    K = num_samples(values)
-    N = plant.sc.N
+    """``flexsat sim``: the loop of the flat parameter values (params.resolve)."""
+    return run(loop_config(values), values)
+
+
+def run(cfg: LoopConfig, values: dict | None = None) -> LoopResult:
+    plant, gen, law = PlantModel(cfg.plant), CommandGenerator(cfg.generator), AdaptiveLaw(cfg.law)
+    K = cfg.num_samples
+    N = plant.N
     X = np.empty((K + 1, plant.X.size))
     # Per-sample scalars and v are collected in lists and converted once at the end: the same numbers as
     # filling arrays element by element, at a fraction of the per-sample cost. (v is never modified in
-    # place: each advance makes a new array, so keeping the references is safe.)
+    # place: each update makes a new array, so keeping the references is safe.)
     v = [None] * (K + 1)
     u, e, ky, U, sat = [0.0] * K, [0.0] * K, [0.0] * K, [None] * K, [False] * K
-    step, advance_to, control = plant.step, gen.advance_to, law.step
+    step, reference, control = plant.update, gen.update, law.update
     T_ns = plant.T_ns
     for k in range(K):
         t_ns = k * T_ns                          # plant.t_ns
         Xk = plant.X
         X[k] = Xk
-        vk = v[k] = advance_to(t_ns)
+        vk = v[k] = reference(t_ns)
         out = control(t_ns, Xk.item(0), Xk.item(N + 1), vk)   # plant.measurement()
         u[k], e[k], ky[k], U[k], sat[k] = out.u, out.e, out.ky_hat, out.U_hat, out.saturated
-        step(out.u)
+        step(t_ns, out.u)
     X[K] = plant.X
-    v[K] = gen.advance_to(plant.t_ns)
+    v[K] = gen.update(plant.t_ns)
     v = np.array(v)
     U = np.array(U, dtype=float).reshape(K, 3)
     t = np.arange(K + 1) * (plant.T_ns * 1e-9)
     tip = X[:, 1:N + 1] @ plant.sc.tip
     return LoopResult(t, X, v, np.array(u, dtype=float), np.array(e, dtype=float), np.array(ky, dtype=float),
-                      U, np.array(sat, dtype=bool), tip, N, dict(values))
+                      U, np.array(sat, dtype=bool), tip, N, dict(values or {}))
+

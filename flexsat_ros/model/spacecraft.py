@@ -8,12 +8,12 @@ Symbols (the paper's):
     rho, EI, CI, Lb, r   mass per length, bending stiffness, Kelvin-Voigt damping, length, hub radius
     Omega   orbital rate [rad/s];  u control torque, d disturbance torque [N m]
     Mpp, m_psip, Kpp, Cpp   modal integrals (3); M(p) = M(0) + (p' Mpp p) e0 e0'
-The equations are those of ../shared/model.md (eq. 2), written as M(p) q_ddot = F(x, u + d).
+The equations are those of docs/model.md (eq. 2), written as M(p) q_ddot = F(x, u + d).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.linalg
@@ -29,25 +29,16 @@ def orbit_rate(altitude: float) -> float:
 
 @dataclass(frozen=True)
 class SpacecraftParams:
-    """Physical parameters (SI). Nominal values are the paper's Section 4."""
-    num_modes: int = 5
-    J: float = 3972.0
-    J1: float = 500.0
-    rho: float = 0.2
-    EI: float = 1500.0
-    CI: float = 545.0
-    Lb: float = 30.0
-    r: float = 1.0
-    Omega: float = field(default_factory=lambda: orbit_rate(400e3))
-
-    @classmethod
-    def from_params(cls, values: dict) -> 'SpacecraftParams':
-        """Build from the flat parameter names of flexsat_ros.params."""
-        return cls(num_modes=int(values['num_modes']), J=values['hub_inertia'],
-                   J1=values['appendage_inertia'], rho=values['mass_per_length'],
-                   EI=values['bending_stiffness'], CI=values['damping_coefficient'],
-                   Lb=values['appendage_length'], r=values['hub_radius'],
-                   Omega=orbit_rate(values['orbit_altitude']))
+    """Physical parameters (SI), symbols as above; made from the parameter table by model.config."""
+    num_modes: int
+    J: float
+    J1: float
+    rho: float
+    EI: float
+    CI: float
+    Lb: float
+    r: float
+    Omega: float
 
     def with_(self, **changes) -> 'SpacecraftParams':
         return replace(self, **changes)
@@ -119,16 +110,6 @@ class Spacecraft:
         """M(p) = M(0) + (p' Mpp p) e0 e0' (eq. 5)."""
         M = self.M0.copy()
         M[0, 0] += p @ self.Mpp @ p
-        return M
-
-    def mass_matrix_direct(self, p: np.ndarray) -> np.ndarray:
-        """M(p) assembled entry by entry from its definition, for checking ``mass_matrix``."""
-        n = self.N
-        M = np.empty((n + 1, n + 1))
-        M[0, 0] = self.params.J + 2.0 * self.params.J1 + sum(
-            p[i] * self.Mpp[i, j] * p[j] for i in range(n) for j in range(n))
-        M[0, 1:] = M[1:, 0] = self.m_psip
-        M[1:, 1:] = self.Mpp
         return M
 
     def forces(self, x: np.ndarray, torque: float) -> np.ndarray:

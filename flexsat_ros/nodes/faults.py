@@ -1,21 +1,27 @@
-"""Fault logging for the nodes: once per burst, never silent, never a flood."""
+"""Faults of a node, counted per reason and logged once per burst: never silent, never a flood."""
 from __future__ import annotations
 
 
-class BurstLog:
-    """Log the first fault of a burst as a warning, and the burst's size when it ends."""
+class Faults:
+    """Count each fault by reason; log the first of a burst as a warning and the burst's size at its end."""
 
     def __init__(self, logger):
         self._logger = logger
+        self.counts: dict[str, int] = {}
         self._bursts: dict[str, int] = {}
 
-    def report(self, key: str, text: str) -> None:
-        n = self._bursts.get(key, 0) + 1
-        self._bursts[key] = n
+    def report(self, reason: str, text: str) -> None:
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+        n = self._bursts.get(reason, 0) + 1
+        self._bursts[reason] = n
         if n == 1:
-            self._logger.warning(text + ' (further ones counted, logged when the burst ends)')
+            self._logger.warning(f'{text} [{reason}; further ones counted, logged when the burst ends]')
 
-    def clear(self, key: str) -> None:
-        n = self._bursts.pop(key, 0)
+    def clear(self, reason: str) -> None:
+        n = self._bursts.pop(reason, 0)
         if n > 1:
-            self._logger.warning(f'{key}: burst of {n} ended')
+            self._logger.warning(f'{reason}: burst of {n} ended')
+
+    def values(self) -> dict[str, int]:
+        """The counts as diagnostics key/values (fault.<reason>)."""
+        return {f'fault.{k}': v for k, v in sorted(self.counts.items())}

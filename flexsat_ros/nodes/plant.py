@@ -1,89 +1,114 @@
-"""The plant node: integrates the spacecraft, publishes what the bus measures, and owns time.
+"""The plant node: the spacecraft model on the bus, and the owner of time.
 
 Publishes  flexsat/measurement (JointState "pitch": psi, psi_dot)   the controller's only input
            flexsat/truth (JointState: pitch, p_i, tip, disturbance)  for analysis, never for control
-           /clock (lockstep)  and /diagnostics (1 Hz and at the end)
+           flexsat/run (latched Header: the run id), /clock, /diagnostics (1 Hz and at the end)
 Subscribes flexsat/torque (WrenchStamped, torque.z, stamped with the measurement time it answers)
 
-clock_mode lockstep: publish the sample at t_k, wait for the torque stamped t_k, advance to t_(k+1).
-    The sample is sent again every ``RESEND_PERIOD`` while unanswered (so a sample lost before discovery
-    completes costs time, not determinism); after ``torque_timeout`` the ``timeout_action`` torque is used.
-clock_mode realtime: a wall timer at rate_hz; each period is integrated at its end with the torque
-    history it saw: a torque takes effect from the first of ``HOLD_BINS`` sub-intervals after it arrived.
-    Torque age (arrival - sample) and deadlines missed (no answer within the period) are counted.
-Faults are counted and logged once per burst; non-finite torques never reach the integrator.
+Start: when ``controller_node`` publishes the torque and subscribes the measurement, ``reference_node``
+subscribes /clock (both in this node's namespace) and ``min_subscribers`` measurement subscribers are
+matched; or at once on ~/start. Each start publishes a new run id on flexsat/run, so the other nodes
+know a new run begins at t = 0.
+clock_mode lockstep: publish the sample at t_k, wait for a valid torque stamped t_k, advance to t_(k+1).
+    Invalid torques (malformed, non-finite, wrong frame, or one the model refuses because it would make
+    the state non-finite or leave its validity) are counted and do not advance the sample. The sample is
+    sent again every ``RESEND_PERIOD`` while unanswered; after ``torque_timeout`` the ``timeout_action``
+    torque is applied. CONTROLLER_LOST timeouts in a row mark the run unhealthy.
+clock_mode realtime: a wall timer at rate_hz; each period is integrated at its end with the torques that
+    arrived in it, each in force from the first of ``HOLD_BINS`` sub-intervals after its arrival.
+The run ends at ``duration`` (exit 0), or diverged (exit 1, the reason logged and on /diagnostics).
 """
 from __future__ import annotations
 
-import math
 import time
+import uuid
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from .. import interface as m
-from .qos import LOOP_QOS
-from ..model.integrate import NonFiniteError, PlantIntegrator
-from ..model.loop import PlantModel, num_samples
-from . import parameters
-from .faults import BurstLog
+from ..model import NonFiniteError, ValidityError
+from ..model.config import num_samples, plant_config
+from ..model.loop import PlantModel, bin_arrivals
+from . import checks, parameters
+from .diagnostics import StatusPublisher, level_of
+from .faults import Faults
+from .qos import LATCHED_QOS, LOOP_QOS
 from .spin import run_node
 
 RESEND_PERIOD = 0.1     # s (wall), lockstep
 HOLD_BINS = 10          # realtime torque-arrival resolution per period
+CONTROLLER_LOST = 5     # consecutive timeouts that mean the controller stopped answering
 
 
 class PlantNode(Node):
     def __init__(self, **kwargs):
         super().__init__('plant', **kwargs)
-        values = parameters.declare(self, 'plant')
-        self.values = values
-        self.model = PlantModel(values)
-        self.K = num_samples(values)
-        self.N = self.model.sc.N
+        self.values = parameters.declare(self, 'plant')
+        cfg = plant_config(self.values)
+        self.model = PlantModel(cfg)
+        self.K = num_samples(cfg.T_ns, self.values['duration'])
+        self.N = self.model.N
+        self.mode = self.values['clock_mode']
         self.add_post_set_parameters_callback(self._on_params)
 
         self.pub_meas = self.create_publisher(JointState, m.MEASUREMENT.name, LOOP_QOS)
         self.pub_truth = self.create_publisher(JointState, m.TRUTH.name, LOOP_QOS)
         self.pub_clock = self.create_publisher(Clock, m.CLOCK.name, LOOP_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, m.DIAGNOSTICS.name, m.DIAGNOSTICS_QOS_DEPTH)
+        self.pub_run = self.create_publisher(Header, m.RUN.name, LATCHED_QOS)
+        self.status_pub = StatusPublisher(self, m.status_name('plant', self.get_namespace()))
         self.create_subscription(WrenchStamped, m.TORQUE.name, self._on_torque, LOOP_QOS)
         self.create_service(Trigger, '~/start', self._on_start)
 
         self._meas = JointState(name=[m.MEASUREMENT_JOINT], position=[0.0], velocity=[0.0])
         self._truth = JointState(name=m.truth_names(self.N))
         self._clock_msg = Clock()
-        self.counts = dict(cycles=0, timeouts=0, resends=0, rejected_nonfinite=0, clamped=0,
-                           stale_torques=0, missed_deadlines=0, published_measurement=0,
-                           published_truth=0, published_clock=0)
-        self.faults = BurstLog(self.get_logger())
+        self.counts = dict(cycles=0, timeouts=0, resends=0, clamped=0, missed_deadlines=0,
+                           published_measurement=0, published_truth=0, published_clock=0)
+        self.faults = Faults(self.get_logger())
+        self.errors: list[str] = []        # reasons the run is not to be trusted
+        self.run_id = ''
         self.u_applied = 0.0
-        self.started = False
-        self.done = False
+        self.started = self.done = False
         self.failed = None
+        self._lost_in_row = 0
         self._wall0 = None
-        self.mode = values['clock_mode']
-        if self.mode == 'realtime':
-            self.bins = PlantIntegrator(self.model.sc, self.model.T_ns * 1e-9 / HOLD_BINS,
-                                        values['disturbance_time_constant'],
-                                        substeps=max(1, self.model.integrator.substeps // HOLD_BINS))
-            self.ages: list[float] = []
-        self.create_timer(1.0, self._publish_diagnostics)
+        self.ages: list[float] = []
+        self.create_timer(1.0, self.publish_status)
         self._start_timer = self.create_timer(0.05, self._try_start)
         self.get_logger().info(
-            f'N = {self.N}, {values["rate_hz"]:g} Hz, {values["duration"]:g} s, {self.mode}; '
-            f'waiting for {values["min_subscribers"]} measurement subscriber(s) and a torque publisher')
+            f'N = {self.N}, {self.values["rate_hz"]:g} Hz, {self.values["duration"]:g} s, {self.mode}; '
+            f'waiting for {self._peers_text()}')
 
     # --- start -------------------------------------------------------------------------------------
+    def _peers_text(self) -> str:
+        v = self.values
+        peers = [f'node {v[k]!r}' for k in ('controller_node', 'reference_node') if v[k]]
+        return ', '.join(peers + [f'{v["min_subscribers"]} measurement subscriber(s)'])
+
+    def _has_endpoint(self, infos, node_name: str) -> bool:
+        ns = self.get_namespace()
+        return any(i.node_name == node_name and i.node_namespace == ns for i in infos)
+
     def _peers_ready(self) -> bool:
-        return (self.pub_meas.get_subscription_count() >= self.values['min_subscribers']
-                and self.count_publishers(m.TORQUE.name) >= 1)
+        v = self.values
+        if self.pub_meas.get_subscription_count() < v['min_subscribers']:
+            return False
+        torque, meas = self.resolve_topic_name(m.TORQUE.name), self.resolve_topic_name(m.MEASUREMENT.name)
+        if v['controller_node']:
+            if not (self._has_endpoint(self.get_publishers_info_by_topic(torque), v['controller_node'])
+                    and self._has_endpoint(self.get_subscriptions_info_by_topic(meas), v['controller_node'])):
+                return False
+        elif self.count_publishers(torque) < 1:
+            return False
+        return not v['reference_node'] or self._has_endpoint(
+            self.get_subscriptions_info_by_topic(self.resolve_topic_name(m.CLOCK.name)), v['reference_node'])
 
     def _try_start(self):
         if not self.started and self._peers_ready():
@@ -101,26 +126,23 @@ class PlantNode(Node):
         self.started = True
         self._start_timer.cancel()
         self._wall0 = time.monotonic()
-        self.get_logger().info('run started')
+        self.run_id = uuid.uuid4().hex
+        self.pub_run.publish(Header(frame_id=self.run_id))
+        self.get_logger().info(f'run {self.run_id} started')
         if self.mode == 'lockstep':
             self._start_watchdog()
-            self._send_sample()
         else:
-            self._last_u = 0.0
-            self._arrivals: list[tuple[float, float]] = []   # (wall time, torque) for this period
+            self._arrivals: list[tuple[float, float]] = []   # (fraction of the period, torque)
             self._tick_wall = time.monotonic()
-            self._answered = False
-            self._send_sample()
             self.create_timer(self.model.T_ns * 1e-9, self._tick)
+        self._send_sample()
 
     # --- publishing --------------------------------------------------------------------------------
     def _send_sample(self):
         t = self.model.t_ns
-        psi, psi_dot = self.model.measurement()
         meas = self._meas
         m.set_stamp(meas.header.stamp, t)
-        meas.position[0] = psi
-        meas.velocity[0] = psi_dot
+        meas.position[0], meas.velocity[0] = self.model.measurement()
         self.pub_meas.publish(meas)
         self.counts['published_measurement'] += 1
         self._publish_clock(t)
@@ -140,40 +162,30 @@ class PlantNode(Node):
         self.pub_truth.publish(msg)
         self.counts['published_truth'] += 1
 
-    # --- torque ------------------------------------------------------------------------------------
-    def _admit(self, u: float) -> float | None:
-        """The torque the actuator applies for a commanded u; None if u is rejected."""
-        if not math.isfinite(u):
-            self.counts['rejected_nonfinite'] += 1
-            self.faults.report('nonfinite', f'non-finite torque {u!r} rejected')
-            return None
-        self.faults.clear('nonfinite')
-        limit = self.values['actuator_torque_limit']
-        if limit > 0.0 and abs(u) > limit:
-            self.counts['clamped'] += 1
-            self.faults.report('clamp', f'torque {u:.6g} N m clamped to the actuator limit {limit:g}')
-            return math.copysign(limit, u)
-        self.faults.clear('clamp')
-        return u
-
+    # --- lockstep ----------------------------------------------------------------------------------
     def _on_torque(self, msg: WrenchStamped):
         if not self.started or self.done:
             return
-        t = m.to_ns(msg.header.stamp)
+        try:
+            t, u = checks.torque(msg)
+        except checks.Invalid as exc:
+            self.faults.report(exc.reason, f'torque rejected: {exc}')
+            return
+        if t != self.model.t_ns or (self.mode == 'realtime' and self._arrivals):
+            self.faults.report('stale', f'torque for t = {t * 1e-9:.3f} s at sample {self.model.t_ns * 1e-9:.3f} s')
+            return
+        self.faults.clear('stale')
         if self.mode == 'realtime':
-            self._on_torque_realtime(t, msg.wrench.torque.z)
+            self.ages.append(time.monotonic() - self._tick_wall)
+            self._arrivals.append((self.ages[-1] / (self.model.T_ns * 1e-9), u))
             return
-        if t != self.model.t_ns:
-            self.counts['stale_torques'] += 1
+        try:
+            self._advance(u)
+        except (NonFiniteError, ValidityError) as exc:
+            self.faults.report('refused', f'torque {u:.6g} N m for t = {t * 1e-9:.3f} s refused: {exc}')
             return
-        u = self._admit(msg.wrench.torque.z)
-        if u is None:
-            u = self._fallback_torque()
+        self._lost_in_row = 0
         self.faults.clear('timeout')
-        self._advance(u)
-
-    def _fallback_torque(self) -> float:
-        return self.u_applied if self.values['timeout_action'] == 'hold' else 0.0
 
     def _start_watchdog(self):
         if getattr(self, '_watchdog_timer', None) is not None:
@@ -182,14 +194,22 @@ class PlantNode(Node):
         self._watchdog_timer = self.create_timer(period, self._watchdog)
 
     def _watchdog(self):
-        if self.done:
+        if self.done or not self.started:
             return
         now = time.monotonic()
         if now - self._sent_wall >= self.values['torque_timeout']:
             self.counts['timeouts'] += 1
-            self.faults.report('timeout', f'no torque for t = {self.model.t_ns * 1e-9:.3f} s within '
-                               f'{self.values["torque_timeout"]:g} s: {self.values["timeout_action"]}')
-            self._advance(self._fallback_torque())
+            self._lost_in_row += 1
+            action = self.values['timeout_action']
+            self.faults.report('timeout', f'no valid torque for t = {self.model.t_ns * 1e-9:.3f} s within '
+                               f'{self.values["torque_timeout"]:g} s: {action}')
+            if self._lost_in_row == CONTROLLER_LOST:
+                self._error(f'controller stopped answering ({CONTROLLER_LOST} samples in a row timed out, '
+                            f'from t = {(self.model.t_ns - (CONTROLLER_LOST - 1) * self.model.T_ns) * 1e-9:.3f} s)')
+            try:
+                self._advance(self.u_applied if action == 'hold' else 0.0)
+            except (NonFiniteError, ValidityError) as exc:
+                self._fail(exc)
         elif now - self._resent_wall >= RESEND_PERIOD:
             self.counts['resends'] += 1
             self._resent_wall = now
@@ -198,134 +218,118 @@ class PlantNode(Node):
             self._publish_clock(self.model.t_ns)
 
     def _advance(self, u: float):
-        """Lockstep: apply u over [t_k, t_(k+1)), then send the next sample (the critical path)."""
+        """Apply u over [t_k, t_(k+1)) (the model may refuse it), then send the next sample."""
         X, t = self.model.X, self.model.t_ns
-        self.u_applied = u
-        try:
-            self.model.step(u)
-        except NonFiniteError as exc:
-            self._fail(exc)
-            return
+        u_a, clamped = self.model.actuate(u)
+        self.model.update(t, u)
+        self.u_applied = u_a
+        if clamped:
+            self.counts['clamped'] += 1
+            self.faults.report('clamped', f'torque {u:.6g} N m clamped to the actuator limit')
+        else:
+            self.faults.clear('clamped')
+        self._after_step(t, X, u_a)
+
+    def _after_step(self, t: int, X: np.ndarray, u: float):
         self.counts['cycles'] += 1
         if self.model.k < self.K:
             self._send_sample()
-            self._publish_truth(t, X, u)
-        else:
-            self._publish_truth(t, X, u)
+        self._publish_truth(t, X, u)
+        if self.model.k >= self.K:
             self._finish()
 
     # --- realtime ----------------------------------------------------------------------------------
-    def _on_torque_realtime(self, t: int, u_cmd: float):
-        if t != self.model.t_ns or self._answered:
-            self.counts['stale_torques'] += 1
-            return
-        u = self._admit(u_cmd)
-        if u is None:
-            return
-        self._answered = True
-        now = time.monotonic()
-        self.ages.append(now - self._tick_wall)
-        self._arrivals.append((now, u))
-
     def _tick(self):
         if self.done:
             return
         now = time.monotonic()
-        period = self.model.T_ns * 1e-9
-        if not self._answered:
+        if not self._arrivals:
             self.counts['missed_deadlines'] += 1
             self.faults.report('deadline', 'torque missed its deadline: previous torque held')
         else:
             self.faults.clear('deadline')
         X0, t0 = self.model.X, self.model.t_ns
-        # Which bins each torque covers: from the first bin boundary after its arrival.
-        u_bins = [self._last_u] * HOLD_BINS
-        for arrival, u in self._arrivals:
-            first = math.ceil((arrival - self._tick_wall) / period * HOLD_BINS)
-            for b in range(max(first, 0), HOLD_BINS):
-                u_bins[b] = u
-        w = self.model.noise.next(self.model.disturbance_enabled)
-        X = X0
+        u_bins = bin_arrivals(self.u_applied, self._arrivals, HOLD_BINS)
         try:
-            for u in u_bins:
-                X = self.bins.advance(X, u, w)
-        except NonFiniteError as exc:
+            self.model.update_binned(t0, u_bins)
+        except (NonFiniteError, ValidityError) as exc:
             self._fail(exc)
             return
-        self.model.X = X
-        self.model.k += 1
-        self._last_u = u_bins[-1]
-        self.u_applied = u_bins[0]
-        self.counts['cycles'] += 1
+        self.u_applied = u_bins[-1]
         self._arrivals = []
-        self._answered = False
         self._tick_wall = now
-        if self.model.k < self.K:
-            self._send_sample()
-        self._publish_truth(t0, X0, u_bins[0])
-        if self.model.k >= self.K:
-            self._finish()
+        self._after_step(t0, X0, u_bins[0])
 
     # --- end and status ----------------------------------------------------------------------------
     def _finish(self):
         self._publish_clock(self.model.t_ns)
         self._publish_truth(self.model.t_ns, self.model.X, self.u_applied)
         self.done = True
-        self._publish_diagnostics()
-        s = self.status()
-        self.get_logger().info('run complete: ' + ', '.join(f'{k}={v}' for k, v in s.items()))
+        self.publish_status()
+        self.get_logger().info(self._summary('run complete'))
+
+    def _error(self, reason: str):
+        if reason not in self.errors:
+            self.errors.append(reason)
+            self.get_logger().error(reason)
 
     def _fail(self, exc: Exception):
         self.failed = f'plant stopped at t = {self.model.t_ns * 1e-9:.3f} s: {exc}'
-        self.get_logger().error(self.failed)
+        self._error(self.failed)
         self.done = True
-        self._publish_diagnostics()
+        self.publish_status()
 
-    def on_exit(self):
-        """Let the last messages leave before the participant goes."""
-        for pub in (self.pub_truth, self.pub_clock, self.pub_diag):
+    def _summary(self, head: str) -> str:
+        return f'{head}: ' + ', '.join(f'{k}={v}' for k, v in self.status().items())
+
+    def on_exit(self, interrupted: bool = False):
+        """A final status and summary; let the last messages leave before the participant goes."""
+        if not self.done:
+            self.publish_status('interrupted')
+            self.get_logger().info(self._summary('run interrupted'))
+        for pub in (self.pub_truth, self.pub_clock, self.status_pub.publisher):
             pub.wait_for_all_acked(Duration(seconds=2.0))
 
     @property
     def exit_status(self) -> int:
-        return 1 if self.failed else 0
+        return 1 if self.errors else 0
 
     def status(self) -> dict:
         wall = time.monotonic() - self._wall0 if self._wall0 else 0.0
         sim = self.model.t_ns * 1e-9
-        s = dict(self.counts, sim_time=round(sim, 9), wall_time=round(wall, 6),
-                 real_time_factor=round(sim / wall, 3) if wall > 0 else 0.0, done=self.done)
-        if self.mode == 'realtime' and self.ages:
+        s = dict(self.counts, **self.faults.values(), sim_time=round(sim, 9), wall_time=round(wall, 6),
+                 real_time_factor=round(sim / wall, 3) if wall > 0 else 0.0, done=self.done,
+                 healthy=not self.errors, run_id=self.run_id)
+        if self.ages:
             a = np.array(self.ages) * 1e6
             s.update(torque_age_p50_us=round(float(np.percentile(a, 50)), 1),
                      torque_age_p99_us=round(float(np.percentile(a, 99)), 1),
                      torque_age_max_us=round(float(a.max()), 1))
         return s
 
-    def _publish_diagnostics(self):
-        status = DiagnosticStatus(level=DiagnosticStatus.OK, name='flexsat plant', hardware_id='sil',
-                                  message='done' if self.done else ('running' if self.started else 'waiting'))
-        if self.counts['timeouts'] or self.counts['missed_deadlines'] or self.counts['rejected_nonfinite']:
-            status.level = DiagnosticStatus.WARN
-        if self.failed:
-            status.level, status.message = DiagnosticStatus.ERROR, self.failed
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in self.status().items()]
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.pub_diag.publish(msg)
+    def publish_status(self, message: str | None = None):
+        if message is None:
+            message = 'done' if self.done else ('running' if self.started else 'waiting')
+        values = self.status()
+        if self.errors:
+            values['reasons'] = '; '.join(self.errors)
+            message = self.errors[-1] if self.failed else message
+        self.status_pub.publish(self.model.t_ns, level_of(self.faults.counts, self.errors), message, values)
 
     def _on_params(self, changes):
         for name, value in parameters.changed_values(changes).items():
             self.values[name] = value
             if name == 'disturbance_enabled':
                 self.model.disturbance_enabled = value
+            if name == 'actuator_torque_limit':
+                self.model.actuator_torque_limit = value
             if name == 'torque_timeout' and self.started and self.mode == 'lockstep':
                 self._start_watchdog()
             self.get_logger().info(f'{name} set to {value}')
 
 
 def main(args=None):
-    with np.errstate(over='ignore', invalid='ignore'):   # divergence is reported once, by _fail
+    with np.errstate(over='ignore', invalid='ignore'):   # divergence is refused or reported, by the model
         return run_node('plant', PlantNode, args, until=lambda node: node.done)
 
 

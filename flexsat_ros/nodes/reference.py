@@ -1,24 +1,32 @@
 """The reference node: the third-order command generator of model/reference.py on the bus.
 
-Subscribes /clock (the plant's sample times). Publishes flexsat/reference (Vector3Stamped in the orbit
-frame: x = v1 = psi* [rad], y = v2 [rad], z = v3 [rad/s]), stamped with the sample time it belongs to.
+Subscribes /clock (the plant's sample times) and flexsat/run (latched run start). Publishes
+flexsat/reference (Vector3Stamped in the orbit frame: x = v1 = psi* [rad], y = v2 [rad], z = v3 [rad/s]),
+stamped with the sample time it belongs to, and /diagnostics (1 Hz).
 
+Every run's maneuver starts at t = 0, whenever this node joins: a new run id restarts the generator at
+t = 0, so a node started mid-run computes the same v(t) as one that was there from the start.
 The generator does not depend on the plant, so the node publishes one sample ahead: on the clock tick t_k
 it publishes v(t_k) if not yet sent and v(t_k + dt), dt the last tick spacing. The controller then finds
 v(t_(k+1)) waiting when the measurement of t_(k+1) arrives, and the reference is off the critical path.
-target_pitch, zeta_c, omega_c change at run time from the last published sample on; a clock going back
-(a restarted plant) restarts the maneuver.
+target_pitch, zeta_c, omega_c change at run time from the last published sample on (and stay for later
+runs). A tick going back within a run is stale: counted, ignored.
 """
 from __future__ import annotations
 
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Header
 
 from .. import interface as m
-from .qos import LOOP_QOS
-from ..model.loop import make_generator
-from . import parameters
+from ..model import NonFiniteError
+from ..model.config import generator_config
+from ..model.reference import CommandGenerator
+from . import checks, parameters
+from .diagnostics import StatusPublisher, level_of
+from .faults import Faults
+from .qos import LATCHED_QOS, LOOP_QOS
 from .spin import run_node
 
 
@@ -27,15 +35,34 @@ class ReferenceNode(Node):
         super().__init__('reference', **kwargs)
         parameters.use_sim_time_by_default(self)
         self.values = parameters.declare(self, 'reference')
-        self.gen = make_generator(self.values)
+        self.gen = CommandGenerator(generator_config(self.values))
         self.add_post_set_parameters_callback(self._on_params)
         self.pub = self.create_publisher(Vector3Stamped, m.REFERENCE.name, LOOP_QOS)
+        self.status_pub = StatusPublisher(self, m.status_name('reference', self.get_namespace()))
         self.create_subscription(Clock, m.CLOCK.name, self._on_clock, LOOP_QOS)
+        self.create_subscription(Header, m.RUN.name, self._on_run, LATCHED_QOS)
+        self.create_timer(1.0, self.publish_status)
         self._msg = Vector3Stamped()
         self._msg.header.frame_id = m.ORBIT_FRAME
         self._last_tick = None
         self._sent: dict[int, tuple] = {}      # the latest published samples, by stamp
-        self.counts = dict(published=0, restarts=0)
+        self.run_id = ''
+        self.counts = dict(published=0, runs=0)
+        self.faults = Faults(self.get_logger())
+
+    def _on_run(self, msg: Header):
+        try:
+            run_id = checks.run_start(msg)
+        except checks.Invalid as exc:
+            self.faults.report(exc.reason, f'run start rejected: {exc}')
+            return
+        if run_id != self.run_id:
+            self.run_id = run_id
+            self.counts['runs'] += 1
+            self.gen = CommandGenerator(generator_config(self.values))
+            self._sent.clear()
+            self._last_tick = None
+            self.get_logger().info(f'run {run_id}: maneuver from t = 0')
 
     def _send(self, t: int, v) -> None:
         msg = self._msg
@@ -48,7 +75,11 @@ class ReferenceNode(Node):
         """Propagate the generator to t (never back) and publish v(t)."""
         if t in self._sent or t < self.gen.t_ns:
             return
-        v = tuple(float(x) for x in self.gen.advance_to(t))
+        try:
+            v = tuple(float(x) for x in self.gen.update(t))
+        except NonFiniteError as exc:
+            self.faults.report('nonfinite', str(exc))
+            return
         self._sent[t] = v
         if len(self._sent) > 4:
             del self._sent[min(self._sent)]
@@ -58,12 +89,9 @@ class ReferenceNode(Node):
         t = m.to_ns(msg.clock)
         last = self._last_tick
         if last is not None and t < last:
-            self.counts['restarts'] += 1
-            self.get_logger().warning(f'clock went back to {t * 1e-9:.3f} s: maneuver restarted')
-            self.gen = make_generator(self.values)
-            self.gen.t_ns = t
-            self._sent.clear()
-            last = None
+            self.faults.report('stale', f'clock went back to {t * 1e-9:.3f} s within run {self.run_id}: ignored')
+            return
+        self.faults.clear('stale')
         self._last_tick = t
         if t == last:
             # The plant resent its tick, so its samples may have been lost: send them again.
@@ -84,6 +112,15 @@ class ReferenceNode(Node):
             self.gen.set_target(self.values['target_pitch'])
         for name, value in new.items():
             self.get_logger().info(f'{name} set to {value} (from t = {self.gen.t_ns * 1e-9:.3f} s)')
+
+    def publish_status(self, message: str = 'running'):
+        values = dict(self.counts, **self.faults.values(), run_id=self.run_id)
+        self.status_pub.publish(self._last_tick or 0, level_of(self.faults.counts, []), message, values)
+
+    def on_exit(self, interrupted: bool = False):
+        self.publish_status('stopped')
+        self.get_logger().info('reference stopped: ' + ', '.join(
+            f'{k}={v}' for k, v in {**self.counts, **self.faults.values()}.items()))
 
 
 def main(args=None):

@@ -12,17 +12,18 @@ from __future__ import annotations
 import datetime
 import json
 import os
-import re
 import sys
 import tempfile
 import time
 
 import yaml
 
-from .. import params
+from .. import interface, params
 from .processes import ProcessSet, claim_domain_id, ros_env
 
 RECORDER_READY = 'recording'
+RUN_KEYS = ('cycles', 'real_time_factor', 'wall_time', 'timeouts', 'resends', 'missed_deadlines', 'clamped',
+            'healthy', 'reasons')
 START_TIMEOUT = 30.0      # s for a node to come up
 
 
@@ -44,26 +45,9 @@ def default_bag_dir(case: str, root: str = 'bags') -> str:
     return os.path.join(root, f'{case}_{stamp}')
 
 
-def parse_status(text: str) -> dict:
-    """The plant's 'run complete: key=value, ...' line as a dict of numbers."""
-    match = re.search(r'run complete: (.*)', text)
-    if not match:
-        return {}
-    out = {}
-    for item in match.group(1).split(', '):
-        key, _, value = item.partition('=')
-        try:
-            out[key] = int(value)
-        except ValueError:
-            try:
-                out[key] = float(value)
-            except ValueError:
-                out[key] = value == 'True' if value in ('True', 'False') else value
-    return out
-
-
 class Progress:
-    """Watches /diagnostics in this process (its own rclpy context) and prints one status line."""
+    """Watches /diagnostics in this process (its own rclpy context): keeps each node's last status
+    (interface.status_values) and prints one progress line from the plant's."""
 
     def __init__(self, domain_id: int, stream, duration: float):
         import rclpy
@@ -80,16 +64,39 @@ class Progress:
         rclpy.init(context=self.context, args=[], signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node('flexsat_sil', context=self.context,
                                       enable_rosout=False, start_parameter_services=False)
-        self.last: dict = {}
-        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+        self.last: dict = {}                   # the plant's last status
+        self.nodes: dict[str, dict] = {}       # node -> its last status
+        self._names = {interface.status_name(n): n for n in interface.LOOP_NODES}
+        self.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS.name, self._on_diag,
+                                      interface.DIAGNOSTICS_QOS_DEPTH)
         self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
 
     def _on_diag(self, msg):
         for status in msg.status:
-            if status.name == 'flexsat plant':
-                self.last = {kv.key: kv.value for kv in status.values}
+            node = self._names.get(status.name)
+            if node is not None:
+                self.nodes[node] = interface.status_values(status)
+            if node == 'plant':
+                self.last = self.nodes[node]
                 self._show()
+
+    def final(self, timeout: float = 5.0) -> dict:
+        """The plant's final status (done, or failed with reasons): waits for it at most ``timeout``."""
+        deadline = time.monotonic() + timeout
+        while not (self.last.get('done') or self.last.get('reasons')) and time.monotonic() < deadline:
+            self.poll()
+        return self.last
+
+    def reasons(self) -> list[str]:
+        """Why the run is not to be trusted, from every node's last status ([] if healthy)."""
+        out = []
+        for node, st in sorted(self.nodes.items()):
+            if st.get('level', 0) >= 2 or st.get('healthy') is False:
+                out += [f'{node}: {r}' for r in str(st.get('reasons', st.get('message'))).split('; ')]
+        if not self.last.get('done'):
+            out.append('plant: the run did not complete')
+        return out
 
     def _show(self) -> None:
         if self.stream is None:
@@ -114,7 +121,8 @@ class Progress:
 
 def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.stderr,
             log_dir: str | None = None, case: str = '') -> dict:
-    """Fly one run over ROS 2. Returns the plant's final counters plus 'bag', 'domain_id', 'logs'."""
+    """Fly one run over ROS 2. Returns the plant's final status (from /diagnostics) plus 'healthy',
+    'reasons', 'bag', 'domain_id', 'logs'."""
     if record and os.path.exists(bag_dir):
         raise SilError(f'bag directory {bag_dir} exists; choose another with --bag')
     bag_parent = os.path.dirname(os.path.abspath(bag_dir))
@@ -144,9 +152,11 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
                     if proc is not plant:
                         raise SilError(f'{proc.name} exited with status {proc.returncode}: '
                                        f'{_tail(proc.output())}')
-            if plant.returncode != 0:
+            if plant.returncode not in (0, 1):      # 1: the run ended unhealthy, with its reasons
                 raise SilError(f'plant exited with status {plant.returncode}: {_tail(plant.output())}')
-            status = parse_status(plant.output())
+            status = dict(watch.final())
+            status['reasons'] = watch.reasons()
+            status['healthy'] = not status['reasons']
         finally:
             if watch is not None:
                 watch.close()
@@ -208,10 +218,8 @@ def run(a) -> int:
     m = report.metrics(tr)
     if a.plot:
         report.plot(tr, a.plot, title=f'flexsat sil {case} ({values["clock_mode"]})')
-    run_keys = {k: status.get(k) for k in ('cycles', 'real_time_factor', 'wall_time', 'timeouts',
-                                            'resends', 'missed_deadlines', 'rejected_nonfinite',
-                                            'clamped', 'torque_age_p50_us', 'torque_age_p99_us',
-                                            'torque_age_max_us') if k in status}
+    run_keys = {k: v for k, v in status.items()
+                if k in RUN_KEYS or k.startswith('fault.') or k.startswith('torque_age_')}
     if a.json:
         print(json.dumps({'case': case, 'mode': values['clock_mode'], **m, **run_keys, 'bag': bag_dir,
                           'logs': status['logs'],
@@ -223,4 +231,7 @@ def run(a) -> int:
         print(f'bag: {bag_dir}')
         if a.plot:
             print(f'figure: {a.plot}')
+    if not status['healthy']:
+        print(f'flexsat sil: run unhealthy: {"; ".join(status["reasons"])}', file=sys.stderr)
+        return 1
     return 0

@@ -1,0 +1,63 @@
+"""Boundary checks of every message a node takes in: shape, joint names, frame, finiteness, stamp.
+
+Each returns the plain values or raises Invalid naming the reason (a short key, counted per reason) and
+what was wrong. Pure functions over message objects: a malformed message never reaches the model.
+"""
+from __future__ import annotations
+
+import math
+
+from .. import interface as m
+
+
+class Invalid(ValueError):
+    def __init__(self, reason: str, text: str):
+        super().__init__(text)
+        self.reason = reason
+
+
+def _finite(reason_text: str, *values: float) -> None:
+    if not all(map(math.isfinite, values)):
+        raise Invalid('nonfinite', f'non-finite {reason_text} {values!r}')
+
+
+def _frame(msg, frame: str, what: str) -> None:
+    if msg.header.frame_id != frame:
+        raise Invalid('frame', f'{what} in frame {msg.header.frame_id!r}, expected {frame!r}')
+
+
+def measurement(msg) -> tuple[int, float, float]:
+    """(t_ns, psi, psi_dot) of a sensor_msgs/JointState on the measurement topic."""
+    names = list(msg.name)
+    if m.MEASUREMENT_JOINT not in names:
+        raise Invalid('joint', f'measurement without joint {m.MEASUREMENT_JOINT!r} (joints {names})')
+    i = names.index(m.MEASUREMENT_JOINT)
+    if len(msg.position) <= i or len(msg.velocity) <= i:
+        raise Invalid('shape', f'measurement with {len(names)} names, {len(msg.position)} positions, '
+                               f'{len(msg.velocity)} velocities')
+    psi, psi_dot = msg.position[i], msg.velocity[i]
+    _finite('measurement', psi, psi_dot)
+    return m.to_ns(msg.header.stamp), psi, psi_dot
+
+
+def reference(msg) -> tuple[int, tuple[float, float, float]]:
+    """(t_ns, v) of a geometry_msgs/Vector3Stamped on the reference topic."""
+    _frame(msg, m.ORBIT_FRAME, 'reference')
+    v = (msg.vector.x, msg.vector.y, msg.vector.z)
+    _finite('reference', *v)
+    return m.to_ns(msg.header.stamp), v
+
+
+def torque(msg) -> tuple[int, float]:
+    """(t_ns, u) of a geometry_msgs/WrenchStamped on the torque topic."""
+    _frame(msg, m.BODY_FRAME, 'torque')
+    u = msg.wrench.torque.z
+    _finite('torque', u)
+    return m.to_ns(msg.header.stamp), u
+
+
+def run_start(msg) -> str:
+    """The run id of a std_msgs/Header on the run topic."""
+    if not msg.frame_id:
+        raise Invalid('run', 'run start without a run id')
+    return msg.frame_id
