@@ -389,7 +389,8 @@ def run_lockstep(procs, ros: RosClient, tmp_path, values: dict, ns: str | None =
     return loop.fly(values)
 
 
-def compare_with_simulate(run: dict, values: dict, rel_tol: float = 1e-9, label: str = 'lockstep') -> dict:
+def compare_with_simulate(run: dict, values: dict, rel_tol: float = 1e-9, label: str = 'lockstep',
+                          faults_ok: bool = False) -> dict:
     """Deviations of a run (from :meth:`Loop.fly`) from simulate(values), per series relative to the
     series' largest value; asserts each is at most ``rel_tol``."""
     ref = simulate(values)
@@ -397,7 +398,7 @@ def compare_with_simulate(run: dict, values: dict, rel_tol: float = 1e-9, label:
     T = round(1e9 / values['rate_hz'])
     status = run['status']
     assert status['cycles'] == K and status['done'] is True, status
-    assert status['timeouts'] == 0 and not any(k.startswith('fault.') for k in status), status
+    assert status['timeouts'] == 0 and (faults_ok or not any(k.startswith('fault.') for k in status)), status
 
     torques = run['torque'].by_stamp()
     assert sorted(torques) == [k * T for k in range(K)], 'torque stamps are not t_0..t_(K-1)'

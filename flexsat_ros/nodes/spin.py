@@ -17,6 +17,7 @@ import signal
 import sys
 
 import rclpy
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
@@ -51,7 +52,12 @@ def run_node(name: str, factory, args=None, *, until=None, executor: str = 'even
     Returns the exit status: 0, 2 for a bad startup parameter, or what ``node.exit_status`` holds.
     """
     stop = _StopFlag()
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except RCLError as exc:           # a malformed --ros-args rule
+        stop.restore()
+        print(f'{name}: error: {str(exc).split(", at ")[0]}', file=sys.stderr, flush=True)
+        return 2
     node = None
     ex = make_executor(executor)
     try:

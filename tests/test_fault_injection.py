@@ -1,0 +1,158 @@
+"""Hostile software on the bus, for real: a rogue publisher fires every malformed variant at every loop
+node while a lockstep run flies, extreme parameters are set live, a node is killed and restarted, and
+each node is interrupted in the middle of the loop. The loop nodes must keep running, count what they
+rejected by reason on /diagnostics, and the run must still equal simulate() where the faults cannot
+change it.
+"""
+import math
+import signal
+
+import pytest
+from geometry_msgs.msg import Vector3Stamped, WrenchStamped
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
+
+from flexsat_ros import interface as m
+from flexsat_ros import params
+from flexsat_ros.model.config import period_ns
+from nominal import num_samples
+from rosclient import (COLLECT_QOS, Loop, compare_with_simulate, node_status, ros, topic,  # noqa: F401
+                       wait_exit, write_params)
+
+pytestmark = pytest.mark.ros
+
+A1 = params.resolve(params.__file__.replace('flexsat_ros/params.py', 'config/A1.yaml'))
+NAN = math.nan
+
+
+class Rogue:
+    """Answers chosen samples of a running loop with malformed messages on every loop topic."""
+
+    def __init__(self, ros, ns: str, T: int, at: set):
+        from flexsat_ros.nodes.qos import LATCHED_QOS, LOOP_QOS
+        node = ros.node
+        self.T, self.at, self.fired = T, at, set()
+        self.meas = node.create_publisher(JointState, topic(m.MEASUREMENT.name, ns), LOOP_QOS)
+        self.ref = node.create_publisher(Vector3Stamped, topic(m.REFERENCE.name, ns), LOOP_QOS)
+        self.torque = node.create_publisher(WrenchStamped, topic(m.TORQUE.name, ns), LOOP_QOS)
+        self.clock = node.create_publisher(Clock, topic(m.CLOCK.name, ns), LOOP_QOS)
+        self.run = node.create_publisher(Header, topic(m.RUN.name, ns), LATCHED_QOS)
+        node.create_subscription(JointState, topic(m.MEASUREMENT.name, ns), self._on_meas, COLLECT_QOS)
+
+    def _stamp(self, msg, t):
+        m.set_stamp(msg.header.stamp, t)
+        return msg
+
+    def _on_meas(self, msg):
+        t = m.to_ns(msg.header.stamp)
+        k = t // self.T
+        if k not in self.at or k in self.fired:
+            return      # our own rogue messages and the plant's resends come back here too
+        self.fired.add(k)
+        bad_meas = [JointState(),                                                  # empty arrays
+                    JointState(name=['pitch']),                                    # no values
+                    JointState(name=['yaw', 'roll'], position=[0.3, 0.1], velocity=[0.0, 0.0]),
+                    JointState(name=['pitch'], position=[NAN], velocity=[0.0]),
+                    JointState(name=['pitch'], position=[0.2], velocity=[math.inf])]
+        for msg_ in bad_meas:
+            self.meas.publish(self._stamp(msg_, t))
+        past = JointState(name=['pitch'], position=[0.5], velocity=[0.5])          # stamped in the past
+        self.meas.publish(self._stamp(past, t - 3 * self.T))
+        for v, frame in (((NAN, 0.0, 0.0), m.ORBIT_FRAME), ((1.0, 0.3, 0.0), 'body'),
+                         ((math.inf, 0.0, 0.0), m.ORBIT_FRAME)):
+            ref = Vector3Stamped()
+            ref.header.frame_id = frame
+            ref.vector.x, ref.vector.y, ref.vector.z = v
+            self.ref.publish(self._stamp(ref, t + self.T))
+        for u, frame in ((NAN, m.BODY_FRAME), (1e308, m.BODY_FRAME), (5.0, 'orbit'), (-math.inf, m.BODY_FRAME)):
+            w = WrenchStamped()
+            w.header.frame_id = frame
+            w.wrench.torque.z = u
+            self.torque.publish(self._stamp(w, t))
+        clock = Clock()
+        m.set_stamp(clock.clock, max(t - 5 * self.T, 0))
+        self.clock.publish(clock)
+        self.run.publish(Header())                                                 # a run start without id
+
+
+def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
+    """Every malformed message is rejected at the node it reaches and counted by reason; none reaches a
+    model: the run equals simulate() to round-off, healthy, every node still running."""
+    ns = '/rogue'
+    values = dict(A1, duration=1.0, torque_timeout=30.0)
+    T = period_ns(values['rate_hz'])
+    loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
+    rogue = Rogue(ros, ns, T, at={10, 40, 70})
+    run = loop.fly(values)
+    dev = compare_with_simulate(run, values, label='under rogue messages', faults_ok=True)
+    assert rogue.fired == {10, 40, 70}
+    plant = run['status']
+    assert plant['healthy'] is True and plant['timeouts'] == 0, plant
+    ctl = node_status(ros, loop.diag, 'controller', ns, until=lambda st: st.get('fault.stale'))
+    ref = node_status(ros, loop.diag, 'reference', ns, until=lambda st: st.get('fault.stale'))
+    # Per reason: 2 without the joint (empty, yaw/roll) + 1 without values, 2 non-finite per firing.
+    assert ctl['fault.joint'] >= 6 and ctl['fault.shape'] >= 3 and ctl['fault.nonfinite'] >= 6 + 6, ctl
+    assert ctl['fault.frame'] >= 3 and ctl['fault.stale'] >= 3 and ctl['fault.run'] >= 1, ctl
+    assert ctl['healthy'] is True, ctl
+    assert ref['fault.stale'] >= 3 and ref['fault.run'] >= 1, ref
+    assert loop.controller.running and loop.reference.running
+    print(f'\nrogue: controller rejected {sum(v for k, v in ctl.items() if k.startswith("fault."))}, '
+          f'reference {sum(v for k, v in ref.items() if k.startswith("fault."))}; plant counted '
+          f'{ {k: v for k, v in plant.items() if k.startswith("fault.")} }; max deviation {max(dev.values()):.1e}')
+
+
+def test_extreme_parameters_are_rejected_live(procs, ros, tmp_path):
+    """Values that would make the mathematics non-finite are out of the table's range: rejected by the
+    running nodes with the reason, the running value kept."""
+    ns = '/extreme'
+    loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', A1), ns)
+    for node, name, value in (('controller', 'gamma', 1e-320), ('controller', 'Gamma', [0.02, 0.0, 0.04]),
+                              ('controller', 'ky_hat_initial', 1e300), ('reference', 'omega_c', 1e308),
+                              ('reference', 'target_pitch', 1e6)):
+        result = ros.set(f'{ns.strip("/")}/{node}', name, value)
+        assert not result.successful and 'out of range' in result.reason, (name, result.reason)
+        assert ros.get(f'{ns.strip("/")}/{node}', name) == A1[name]
+    assert loop.controller.running and loop.reference.running
+
+
+def test_reference_killed_and_restarted_mid_run_equals_simulate(procs, ros, tmp_path):
+    """A reference SIGKILLed mid-run and started again joins the run at t = 0 (the latched run id): it
+    computes the same v(t), the plant waits for the answers (long torque_timeout), and the run still
+    equals simulate()."""
+    ns = '/refkill'
+    values = dict(A1, duration=2.0, torque_timeout=60.0)
+    T = period_ns(values['rate_hz'])
+    loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
+    plant = loop.start_plant(values, 'plant')
+    ros.wait_for(lambda: len(loop.torque.by_stamp()) >= 60, 30.0, '60 torques')
+    loop.reference.kill()
+    reference2 = procs.start_node('reference', ['--ros-args', '--params-file', loop.params_file,
+                                                '-r', f'__ns:={ns}', '-r', f'/clock:={ns}/clock'],
+                                  name='reference-2')
+    assert wait_exit(plant, 90.0) == 0, plant.output()[-3000:]
+    K = num_samples(values)
+    ros.wait_for(lambda: len(loop.truth.by_stamp()) >= K + 1, 10.0, 'truth')
+    status = node_status(ros, loop.diag, 'plant', ns)
+    run = dict(meas=loop.meas, torque=loop.torque, truth=loop.truth, status=status, wall=0.0, K=K)
+    compare_with_simulate(run, values, rel_tol=1e-9, label='reference restarted', faults_ok=True)
+    assert reference2.wait_for_output(': maneuver from t = 0', 5.0)
+
+
+@pytest.mark.parametrize('node', ['plant', 'controller', 'reference'])
+def test_sigint_in_the_middle_of_the_loop_is_clean(procs, ros, tmp_path, node):
+    """SIGINT to a node while the lockstep loop runs: no traceback, a final summary line, exit 0."""
+    ns = f'/int_{node}'
+    values = dict(A1, duration=100.0, torque_timeout=60.0)
+    loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
+    plant = loop.start_plant(values, 'plant')
+    ros.wait_for(lambda: len(loop.torque.by_stamp()) >= 50, 30.0, '50 torques')
+    proc = {'plant': plant, 'controller': loop.controller, 'reference': loop.reference}[node]
+    proc.send_signal(signal.SIGINT)
+    rc = wait_exit(proc, 20.0)
+    out = proc.output()
+    assert 'Traceback' not in out and 'FATAL' not in out, out[-3000:]
+    summary = {'plant': 'run interrupted: cycles=', 'controller': 'controller stopped: samples=',
+               'reference': 'reference stopped: published='}[node]
+    assert summary in out, out[-3000:]
+    assert rc == 0, out[-3000:]
