@@ -245,6 +245,7 @@ def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
             t = k * T
             v = v_all[k]
             msg_ref = Vector3Stamped()
+            msg_ref.header.frame_id = m.ORBIT_FRAME
             m.set_stamp(msg_ref.header.stamp, t)
             msg_ref.vector.x, msg_ref.vector.y, msg_ref.vector.z = (float(x) for x in v)
             msg_meas = JointState(name=[m.MEASUREMENT_JOINT], position=[float(psi[k])],

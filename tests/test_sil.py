@@ -64,8 +64,9 @@ def test_sil_bag_holds_every_published_message(lockstep_run):
     assert counts['/flexsat/controller_state'] == K
     assert counts['/flexsat/truth'] == K + 1
     assert counts['/clock'] == K + 1 + resends
-    # The reference publishes one sample ahead: t_0 .. t_(K+1).
-    assert counts['/flexsat/reference'] == K + 2
+    # The reference publishes one sample ahead, t_0 .. t_(K+1), and sends its (at most two) pending
+    # samples again on each resent tick.
+    assert K + 2 <= counts['/flexsat/reference'] <= K + 2 + 2 * resends
     assert counts['/diagnostics'] >= 1 and counts['/rosout'] >= 1
     assert info.complete
 

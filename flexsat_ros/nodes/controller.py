@@ -73,11 +73,12 @@ class ControllerNode(Node):
             return
         if run_id == self.run_id:
             return
-        if self.run_id:
-            self.get_logger().info(f'run {run_id} started: estimates reset')
-        self.run_id = run_id
-        self.errors = []
         self.counts['runs'] += 1
+        first, self.run_id = not self.run_id, run_id
+        if first:       # the state is this run's already: the law started fresh with the node
+            return
+        self.get_logger().info(f'run {run_id} started: estimates reset')
+        self.errors = []
         self.law.reset()
         self._refs, self._pending, self._last_t = {}, None, None
 

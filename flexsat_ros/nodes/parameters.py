@@ -5,9 +5,8 @@ on-set callback rejects a bad value with the table's reason and leaves the runni
 """
 from __future__ import annotations
 
-import math
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, ParameterType
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.parameter import Parameter
 
@@ -32,13 +31,11 @@ def descriptor(p: params.Param) -> ParameterDescriptor:
         description=f'{p.description} [{p.unit}] (paper: {p.symbol})',
         additional_constraints=f'accepted: {p.range_text()}' + ('' if p.live else '; read-only while running'),
         read_only=not p.live)
-    # ROS ranges are closed and finite: declare them only where the table's range is.
-    if p.low is not None and p.high is not None and not (p.low_open or p.high_open):
-        if p.kind == 'int':
-            d.integer_range = [IntegerRange(from_value=int(p.low), to_value=int(p.high), step=1)]
-        elif p.kind == 'float' and math.isfinite(p.low) and math.isfinite(p.high):
-            d.floating_point_range = [FloatingPointRange(from_value=float(p.low), to_value=float(p.high),
-                                                         step=0.0)]
+    # Integer ranges go into the descriptor too (closed, as ROS ranges are); a float range would make
+    # rclpy reject a value with its own message before the table's check names the accepted range, so
+    # floats carry theirs in additional_constraints only.
+    if p.kind == 'int' and p.low is not None and p.high is not None:
+        d.integer_range = [IntegerRange(from_value=int(p.low), to_value=int(p.high), step=1)]
     return d
 
 

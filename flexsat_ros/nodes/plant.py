@@ -12,8 +12,8 @@ know a new run begins at t = 0.
 clock_mode lockstep: publish the sample at t_k, wait for a valid torque stamped t_k, advance to t_(k+1).
     Invalid torques (malformed, non-finite, wrong frame, or one the model refuses because it would make
     the state non-finite or leave its validity) are counted and do not advance the sample. The sample is
-    sent again every ``RESEND_PERIOD`` while unanswered; after ``torque_timeout`` the ``timeout_action``
-    torque is applied. CONTROLLER_LOST timeouts in a row mark the run unhealthy.
+    sent again every ``RESEND_PERIOD`` while unanswered; after ``torque_timeout`` (for the first sample of a
+    run started by its peers, at least FIRST_ANSWER_TIMEOUT) the ``timeout_action`` torque is applied. CONTROLLER_LOST timeouts in a row mark the run unhealthy.
 clock_mode realtime: a wall timer at rate_hz; each period is integrated at its end with the torques that
     arrived in it, each in force from the first of ``HOLD_BINS`` sub-intervals after its arrival.
 The run ends at ``duration`` (exit 0), or diverged (exit 1, the reason logged and on /diagnostics).
@@ -45,6 +45,9 @@ from .spin import run_node
 RESEND_PERIOD = 0.1     # s (wall), lockstep
 HOLD_BINS = 10          # realtime torque-arrival resolution per period
 CONTROLLER_LOST = 5     # consecutive timeouts that mean the controller stopped answering
+# s: the first sample of a run started by its peers waits this long for its answer at least: the plant
+# sees the controller's reader before the controller has necessarily matched the plant's writer.
+FIRST_ANSWER_TIMEOUT = 30.0
 
 
 class PlantNode(Node):
@@ -78,6 +81,7 @@ class PlantNode(Node):
         self.started = self.done = False
         self.failed = None
         self._lost_in_row = 0
+        self._by_peers = False
         self._wall0 = None
         self.ages: list[float] = []
         self.create_timer(1.0, self.publish_status)
@@ -112,6 +116,7 @@ class PlantNode(Node):
 
     def _try_start(self):
         if not self.started and self._peers_ready():
+            self._by_peers = True
             self._start()
 
     def _on_start(self, request, response):
@@ -197,7 +202,10 @@ class PlantNode(Node):
         if self.done or not self.started:
             return
         now = time.monotonic()
-        if now - self._sent_wall >= self.values['torque_timeout']:
+        timeout = self.values['torque_timeout']
+        if self._by_peers and self.model.k == 0:
+            timeout = max(timeout, FIRST_ANSWER_TIMEOUT)
+        if now - self._sent_wall >= timeout:
             self.counts['timeouts'] += 1
             self._lost_in_row += 1
             action = self.values['timeout_action']

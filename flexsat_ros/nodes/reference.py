@@ -4,8 +4,9 @@ Subscribes /clock (the plant's sample times) and flexsat/run (latched run start)
 flexsat/reference (Vector3Stamped in the orbit frame: x = v1 = psi* [rad], y = v2 [rad], z = v3 [rad/s]),
 stamped with the sample time it belongs to, and /diagnostics (1 Hz).
 
-Every run's maneuver starts at t = 0, whenever this node joins: a new run id restarts the generator at
-t = 0, so a node started mid-run computes the same v(t) as one that was there from the start.
+Every run's maneuver starts at t = 0, whenever this node joins: the generator starts at t = 0 with the
+node, and each later run id restarts it at t = 0, so a node started mid-run computes the same v(t) as
+one that was there from the start.
 The generator does not depend on the plant, so the node publishes one sample ahead: on the clock tick t_k
 it publishes v(t_k) if not yet sent and v(t_k + dt), dt the last tick spacing. The controller then finds
 v(t_(k+1)) waiting when the measurement of t_(k+1) arrives, and the reference is off the critical path.
@@ -56,13 +57,16 @@ class ReferenceNode(Node):
         except checks.Invalid as exc:
             self.faults.report(exc.reason, f'run start rejected: {exc}')
             return
-        if run_id != self.run_id:
-            self.run_id = run_id
-            self.counts['runs'] += 1
-            self.gen = CommandGenerator(generator_config(self.values))
-            self._sent.clear()
-            self._last_tick = None
-            self.get_logger().info(f'run {run_id}: maneuver from t = 0')
+        if run_id == self.run_id:
+            return
+        self.counts['runs'] += 1
+        first, self.run_id = not self.run_id, run_id
+        self.get_logger().info(f'run {run_id}: maneuver from t = 0')
+        if first:       # the generator has run from t = 0 since this node started
+            return
+        self.gen = CommandGenerator(generator_config(self.values))
+        self._sent.clear()
+        self._last_tick = None
 
     def _send(self, t: int, v) -> None:
         msg = self._msg

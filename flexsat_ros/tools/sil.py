@@ -69,6 +69,10 @@ class Progress:
         self._names = {interface.status_name(n): n for n in interface.LOOP_NODES}
         self.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS.name, self._on_diag,
                                       interface.DIAGNOSTICS_QOS_DEPTH)
+        # Counted among the plant's measurement subscribers, so the plant starts only once this node is
+        # matched: its final status then reaches us however short the run.
+        from sensor_msgs.msg import JointState
+        self.node.create_subscription(JointState, interface.MEASUREMENT.name, lambda msg: None, 1, raw=True)
         self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
 
@@ -142,10 +146,10 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
                                                     '-p', f'run_case:={case}'])
                 if not rec.wait_for_output(RECORDER_READY, START_TIMEOUT):
                     raise SilError(f'recorder did not start: {_tail(rec.output())}')
+            watch = Progress(lease.domain_id, progress, values['duration'])
             procs.start_node('reference', node_args)
             procs.start_node('controller', node_args)
-            plant = procs.start_node('plant', [*node_args, '-p', f'min_subscribers:={2 if record else 1}'])
-            watch = Progress(lease.domain_id, progress, values['duration'])
+            plant = procs.start_node('plant', [*node_args, '-p', f'min_subscribers:={3 if record else 2}'])
             while plant.running:
                 watch.poll()
                 for proc in procs.exited():
