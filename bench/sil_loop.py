@@ -37,7 +37,7 @@ import _common as c  # noqa: E402
 from bench.pingpong import measure_round_trip  # noqa: E402
 from flexsat_ros import params  # noqa: E402
 from flexsat_ros.tools.processes import ProcessSet, claim_domain_id, node_command, ros_env  # noqa: E402
-from flexsat_ros.tools.sil import RECORDER_READY, params_yaml, parse_status  # noqa: E402
+from flexsat_ros.tools.sil import RECORDER_READY, Progress, params_yaml  # noqa: E402
 
 TARGET_RATIO = 1.25
 TARGET_RTF = 15.0
@@ -68,12 +68,15 @@ def fly(values: dict, *, record: bool, env: dict, repo: Path, work: Path, timeou
                                                    '-p', f'run_params_file:={run_file}'])
             if not nodes['recorder'].wait_for_output(RECORDER_READY, 60):
                 raise RuntimeError(f'recorder did not start:\n{nodes["recorder"].output()[-2000:]}')
+        # The plant's final status comes from /diagnostics; the watcher counts as a measurement subscriber.
+        watch = Progress(int(env['ROS_DOMAIN_ID']), None, values['duration'])
         for n in ('reference', 'controller'):
             if n not in skip_nodes:
                 nodes[n] = start(n, node_args)
-        plant = nodes['plant'] = start('plant', [*node_args, '-p',
-                                                 f'min_subscribers:={2 if record else 1}'])
-        if not plant.wait_for_output('run started', 60):
+        peers = [f'{n}_node:=' + ("''" if n in skip_nodes else n) for n in ('controller', 'reference')]
+        plant = nodes['plant'] = start('plant', [*node_args, '-p', f'min_subscribers:={3 if record else 2}',
+                                                 *(x for p in peers for x in ('-p', p))])
+        if not plant.wait_for_output(' started', 60):
             raise RuntimeError(f'plant did not start:\n{plant.output()[-2000:]}')
         if rt_priority:
             for p in nodes.values():
@@ -91,10 +94,10 @@ def fly(values: dict, *, record: bool, env: dict, repo: Path, work: Path, timeou
                      '--pid', str(p.pid), '--format', 'raw', '--rate', '250', '--nonblocking',
                      '-o', str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)))
         deadline = time.monotonic() + timeout
-        while 'run complete' not in plant.output():
-            if not plant.running or time.monotonic() > deadline:
+        while not watch.last.get('done'):
+            if not plant.running and not watch.final().get('done') or time.monotonic() > deadline:
                 raise RuntimeError(f'plant did not complete:\n{plant.output()[-3000:]}')
-            time.sleep(0.005)
+            watch.poll()
         cpu = meter.delta()
         foreign = meter.foreign_cores(sum(d['cpu_s'] for d in cpu.values() if d))
         for _, _, spy in spies:
@@ -105,7 +108,8 @@ def fly(values: dict, *, record: bool, env: dict, repo: Path, work: Path, timeou
             except subprocess.TimeoutExpired:
                 spy.kill()
         plant.wait(30)
-        status = parse_status(plant.output())
+        status = watch.final()
+        watch.close()
         for n in LOOP_NODES:       # the loop first, the recorder last (it drains and finalizes)
             if n in nodes:
                 nodes[n].stop()

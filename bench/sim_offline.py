@@ -34,6 +34,7 @@ import numpy as np  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 
 from flexsat_ros import params  # noqa: E402
+from flexsat_ros.model.config import plant_config  # noqa: E402
 from flexsat_ros.model.loop import PlantModel, simulate  # noqa: E402
 
 TARGET_RTF_N5 = 500.0
@@ -46,7 +47,7 @@ def time_simulate(values: dict, repeat: int) -> dict:
     walls, cpus, setups = [], [], []
     for _ in range(repeat):
         t0 = time.perf_counter()
-        PlantModel(values)
+        PlantModel(plant_config(values))
         setups.append(time.perf_counter() - t0)
         t0, c0 = time.perf_counter(), time.process_time()
         simulate(values)
@@ -76,7 +77,7 @@ def accuracy(values: dict, horizon: float, rtols) -> dict:
     """Errors and times over the first ``horizon`` seconds: ours vs LSODA, both against Radau."""
     vals = dict(values, duration=horizon)
     res = simulate(vals)
-    plant = PlantModel(vals)
+    plant = PlantModel(plant_config(vals))
     sc, T, N = plant.sc, plant.T_ns * 1e-9, plant.sc.N
     torques = [float(u) for u in res.u]
     X0 = plant.X.copy()

@@ -13,7 +13,8 @@ clock_mode lockstep: publish the sample at t_k, wait for a valid torque stamped 
     Invalid torques (malformed, non-finite, wrong frame, or one the model refuses because it would make
     the state non-finite or leave its validity) are counted and do not advance the sample. The sample is
     sent again every ``RESEND_PERIOD`` while unanswered; after ``torque_timeout`` (for the first sample of a
-    run started by its peers, at least FIRST_ANSWER_TIMEOUT) the ``timeout_action`` torque is applied. CONTROLLER_LOST timeouts in a row mark the run unhealthy.
+    run started by its peers, at least FIRST_ANSWER_TIMEOUT) the ``timeout_action`` torque is applied.
+    CONTROLLER_LOST timeouts in a row mark the run unhealthy.
 clock_mode realtime: a wall timer at rate_hz; each period is integrated at its end with the torques that
     arrived in it, each in force from the first of ``HOLD_BINS`` sub-intervals after its arrival.
 The run ends at ``duration`` (exit 0), or diverged (exit 1, the reason logged and on /diagnostics).
