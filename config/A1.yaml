@@ -1,7 +1,7 @@
 # Case A1: the paper's nominal run (Fig. 2): ky_hat(0) = -1e5, U_hat(0) = 0.
 # Maganti & Singh (2007), Section 4. Units SI, angles in radians; see README for each name.
 # Use: flexsat sim --params-file config/A1.yaml, or ros2 run flexsat_ros <node> --ros-args --params-file config/A1.yaml
-plant:
+/**/plant:
   ros__parameters:
     num_modes: 5
     hub_inertia: 3972.0
@@ -21,7 +21,7 @@ plant:
     disturbance_amplitude: 1.0
     disturbance_time_constant: 0.5
     disturbance_seed: 0
-controller:
+/**/controller:
   ros__parameters:
     lam: 100.0
     gamma: 0.01
@@ -32,7 +32,7 @@ controller:
     U_hat_initial: [0.0, 0.0, 0.0]
     torque_limit: 0.0
     adaptation_enabled: true
-reference:
+/**/reference:
   ros__parameters:
     zeta_c: 1.0
     omega_c: 0.07

@@ -208,7 +208,8 @@ def parse_assignment(text: str) -> tuple[str, Any]:
 
 
 def load_params_file(path: str) -> dict[str, Any]:
-    """Read a ROS 2 parameter file (``node: ros__parameters: {...}``, '/**' and '/node' keys allowed).
+    """Read a ROS 2 parameter file (``node: ros__parameters: {...}``; keys 'node', '/node', '/**',
+    '/**/node' or '/ns/node', the last path element naming the node).
 
     Returns the validated flat mapping; a name under the wrong node is an error.
     """
@@ -226,7 +227,7 @@ def load_params_file(path: str) -> dict[str, Any]:
         raise ParameterError(f'params file {path}: expected a mapping of node names')
     out: dict[str, Any] = {}
     for key, body in doc.items():
-        node = str(key).lstrip('/')
+        node = str(key).strip('/').rsplit('/', 1)[-1]
         if not isinstance(body, dict) or not isinstance(body.get('ros__parameters'), dict):
             raise ParameterError(f'params file {path}: {key}: expected ros__parameters')
         for name, value in body['ros__parameters'].items():

@@ -18,8 +18,16 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 PKG = 'flexsat_ros'
 EXECUTABLES = ('plant', 'controller', 'reference', 'recorder', 'replay', 'flexsat')
-SOURCES = ('package.xml', 'setup.py', 'setup.cfg', 'resource', 'flexsat_ros', 'config')
+SOURCES = ('package.xml', 'setup.py', 'setup.cfg', 'pyproject.toml', 'resource', 'flexsat_ros', 'config',
+           'launch')
 
+
+def readme_colcon_command() -> list[str]:
+    """The README's build line (``colcon build ...``): the test builds with exactly it."""
+    lines = [ln.split() for ln in (REPO / 'README.md').read_text().splitlines()
+             if ln.strip().startswith('colcon build')]
+    assert len(lines) == 1, f'expected one `colcon build` line in README.md, found {len(lines)}'
+    return lines[0]
 
 
 @pytest.fixture(scope='module')
@@ -41,9 +49,11 @@ def colcon_install(tmp_path_factory):
     env = {k: v for k, v in os.environ.items()
            if k not in ('AMENT_PREFIX_PATH', 'COLCON_PREFIX_PATH', 'CMAKE_PREFIX_PATH')}
     env['COLCON_HOME'] = str(ws / '.colcon')  # ignore any user colcon config
-    cmd = [sys.executable, '-m', 'colcon', '--log-base', str(ws / 'log'), 'build',
-           '--base-paths', str(ws / 'src'), '--build-base', str(ws / 'build'),
-           '--install-base', str(ws / 'install'), '--event-handlers', 'console_direct+']
+    colcon, build, *readme_args = readme_colcon_command()
+    assert (colcon, build) == ('colcon', 'build')
+    # The README's line as a user runs it in the workspace root, plus where to put the log.
+    cmd = [sys.executable, '-m', 'colcon', '--log-base', str(ws / 'log'), 'build', *readme_args,
+           '--event-handlers', 'console_direct+']
     result = subprocess.run(cmd, cwd=ws, env=env, stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             timeout=180)
@@ -91,9 +101,11 @@ def test_colcon_install_layout(colcon_install):
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / PKG).is_file()
     installed_xml = prefix / 'share' / PKG / 'package.xml'
     assert installed_xml.read_text() == (REPO / 'package.xml').read_text()
-    configs = sorted(p.name for p in (REPO / 'config').glob('*.yaml'))
-    installed = sorted(p.name for p in (prefix / 'share' / PKG / 'config').glob('*.yaml'))
-    assert installed == configs
+    configs = sorted(p.name for p in (REPO / 'config').iterdir() if p.suffix in ('.yaml', '.json'))
+    installed = sorted(p.name for p in (prefix / 'share' / PKG / 'config').iterdir())
+    assert installed == configs and 'foxglove_layout.json' in installed
+    launch = prefix / 'share' / PKG / 'launch' / 'sil.launch.py'
+    assert launch.read_text() == (REPO / 'launch' / 'sil.launch.py').read_text()
     pkg_dir = site_packages(prefix) / PKG
     assert (pkg_dir / '__init__.py').is_file()
     assert (pkg_dir / 'tools' / 'processes.py').is_file()

@@ -129,4 +129,4 @@ def test_paper_cases_differ_from_defaults_only_where_the_case_says(case, differe
     doc = yaml.safe_load((REPO / 'config' / f'{case}.yaml').read_text())
     for node, body in doc.items():
         for name in body['ros__parameters']:
-            assert BY_NAME[name].node == node
+            assert BY_NAME[name].node == node.rsplit('/', 1)[-1]

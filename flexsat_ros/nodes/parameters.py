@@ -6,6 +6,7 @@ on-set callback rejects a bad value with the table's reason and leaves the runni
 from __future__ import annotations
 
 import math
+import sys
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rcl_interfaces.msg import SetParametersResult
@@ -85,3 +86,35 @@ def use_sim_time_by_default(node) -> None:
     """Nodes other than the plant follow /clock unless told otherwise (-p use_sim_time:=false)."""
     if 'use_sim_time' not in node._parameter_overrides:
         node.set_parameters([Parameter('use_sim_time', value=True)])
+
+
+def wants_help(args=None) -> bool:
+    """True if -h or --help comes before any --ros-args (``args`` as rclpy takes them: argv[0] first)."""
+    argv = list(sys.argv if args is None else args)[1:]
+    if '--ros-args' in argv:
+        argv = argv[:argv.index('--ros-args')]
+    return '-h' in argv or '--help' in argv
+
+
+def usage(node_name: str) -> str:
+    """The --help text of a loop node: how to start it and its parameters from the table."""
+    lines = [f'usage: {node_name} [-h] [--ros-args [-p NAME:=VALUE]... [--params-file FILE] '
+             '[-r __ns:=/NAMESPACE] [-r __node:=NAME]]',
+             '',
+             f'The flexsat_ros {node_name} node (ROS 2). Its parameters, set at start with '
+             '--ros-args -p NAME:=VALUE or a params file',
+             f'("{node_name}:" or "/**/{node_name}:" section), the live ones also at run time '
+             f'(ros2 param set /{node_name} NAME VALUE):',
+             '']
+    table = [p for p in params.TABLE if p.node == node_name]
+    width = max((len(p.name) for p in table), default=0)
+    for p in table:
+        default = str(p.default).lower() if isinstance(p.default, bool) else p.default
+        unit = '' if p.unit == '-' else f' [{p.unit}]'
+        lines.append(f'  {p.name:<{width}}  {p.description}{unit}')
+        lines.append(f'  {"":<{width}}  default {default}; accepted: {p.range_text()}; '
+                     f'{"live" if p.live else "read-only while running"}')
+    lines += ['', 'options:', '  -h, --help  show this help and exit (before --ros-args)',
+              '  --ros-args  ROS arguments: -p NAME:=VALUE, --params-file FILE, -r FROM:=TO, '
+              '--log-level LEVEL']
+    return '\n'.join(lines)

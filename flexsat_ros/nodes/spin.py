@@ -14,7 +14,7 @@ import rclpy
 import rclpy.utilities
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-from .parameters import StartupParameterError
+from .parameters import StartupParameterError, usage, wants_help
 
 SPIN_TIMEOUT = 0.1   # s: how often a spinning node looks at its stop condition
 
@@ -31,6 +31,9 @@ def run_node(name: str, factory, args=None, until=None) -> int:
 
     Returns the exit status: 0, 2 for a bad startup parameter, or what ``node.exit_status`` holds.
     """
+    if wants_help(args):
+        print(usage(name))
+        return 0
     rclpy.init(args=args)
     node = None
     executor = make_executor()

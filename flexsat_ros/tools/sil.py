@@ -20,6 +20,7 @@ import time
 import yaml
 
 from .. import params
+from ..interface import LOOP_NODES
 from .processes import ProcessSet, claim_domain_id, ros_env
 
 RECORDER_READY = 'recording'
@@ -31,12 +32,27 @@ class SilError(Exception):
 
 
 def params_yaml(values: dict) -> str:
-    """The run's values as a ROS 2 parameter file, one section per node."""
+    """The run's values as a ROS 2 parameter file, one '/**/node' section per node (any namespace)."""
     doc = {}
     for p in params.TABLE:
         if p.node in params.NODES:
-            doc.setdefault(p.node, {'ros__parameters': {}})['ros__parameters'][p.name] = values[p.name]
+            section = doc.setdefault(f'/**/{p.node}', {'ros__parameters': {}})
+            section['ros__parameters'][p.name] = values[p.name]
     return yaml.safe_dump(doc, sort_keys=False)
+
+
+def node_arguments(run_file: str, *, bag_dir: str | None = None, case: str = '') -> dict[str, list[str]]:
+    """Each node's command-line arguments in a run, in start order: the recorder (when ``bag_dir``
+    is given), then the loop nodes. `flexsat sil` and launch/sil.launch.py both start these."""
+    args = ['--ros-args', '--params-file', run_file]
+    out = {}
+    if bag_dir is not None:
+        out['recorder'] = [*args, '-p', f'bag:={bag_dir}', '-p', f'run_params_file:={run_file}',
+                           '-p', f'run_case:={case}']
+    for node in LOOP_NODES:
+        out[node] = list(args)
+    out['plant'] += ['-p', f'min_subscribers:={1 if bag_dir is None else 2}']
+    return out
 
 
 def default_bag_dir(case: str, root: str = 'bags') -> str:
@@ -123,20 +139,18 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
     run_file = os.path.join(log_dir, 'run_params.yaml')
     with open(run_file, 'w') as f:
         f.write(params_yaml(values))
-    node_args = ['--ros-args', '--params-file', run_file]
+    node_args = node_arguments(run_file, bag_dir=bag_dir if record else None, case=case)
 
     with claim_domain_id() as lease, ProcessSet(env=ros_env(lease.domain_id), log_dir=log_dir) as procs:
         watch = None
         try:
             if record:
-                rec = procs.start_node('recorder', [*node_args, '-p', f'bag:={bag_dir}',
-                                                    '-p', f'run_params_file:={run_file}',
-                                                    '-p', f'run_case:={case}'])
+                rec = procs.start_node('recorder', node_args['recorder'])
                 if not rec.wait_for_output(RECORDER_READY, START_TIMEOUT):
                     raise SilError(f'recorder did not start: {_tail(rec.output())}')
-            procs.start_node('reference', node_args)
-            procs.start_node('controller', node_args)
-            plant = procs.start_node('plant', [*node_args, '-p', f'min_subscribers:={2 if record else 1}'])
+            procs.start_node('reference', node_args['reference'])
+            procs.start_node('controller', node_args['controller'])
+            plant = procs.start_node('plant', node_args['plant'])
             watch = Progress(lease.domain_id, progress, values['duration'])
             while plant.running:
                 watch.poll()
