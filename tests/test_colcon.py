@@ -1,19 +1,25 @@
-"""The package builds with colcon (ament_python) into the standard ROS 2 install layout, and an
-installed executable runs from the install tree the way ``ros2 run`` starts it.
+"""The package builds with colcon (ament_python) into the standard ROS 2 install layout, with the
+README's own ``colcon build`` line; an installed executable runs from the install tree the way
+``ros2 run`` starts it, and the installed launch file names the installed executables.
 
 Also checks, when this interpreter's environment has flexsat_ros pip-installed, that the
 console scripts landed next to the interpreter (``pip install -e .``).
 """
+import importlib
 import importlib.metadata
 import importlib.util
 import os
+import runpy
 import shutil
 import site
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
+
+from flexsat_ros.interface import LOOP_NODES
 
 REPO = Path(__file__).resolve().parents[1]
 PKG = 'flexsat_ros'
@@ -169,3 +175,52 @@ def test_pip_console_scripts_next_to_interpreter():
     bindir = Path(sys.executable).parent
     for exe in EXECUTABLES:
         assert (bindir / exe).is_file(), f'pip did not install console script {bindir / exe}'
+
+
+def test_installed_launch_file_names_installed_executables(colcon_install, tmp_path, monkeypatch):
+    """Without the launch packages: the installed sil.launch.py loads, and every process it would
+    start is an installed executable `ros2 run` finds (the recorder, then interface.LOOP_NODES)."""
+    monkeypatch.setattr(tempfile, 'tempdir', str(tmp_path))     # where plan() writes run files
+    share = colcon_install / 'share' / PKG
+    plan = runpy.run_path(str(share / 'launch' / 'sil.launch.py'))['plan']
+    nodes = plan(str(share / 'config' / 'A1.yaml'), str(tmp_path / 'bag'))
+    assert list(nodes) == ['recorder', *LOOP_NODES]
+    env = ros_run_env(colcon_install)
+    for executable in nodes:
+        ros_run_resolve(PKG, executable, env)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_launch_file_flies_a_recorded_run(colcon_install, procs, tmp_path):
+    """`ros2 launch flexsat_ros sil.launch.py` as LaunchService runs it: a lockstep run, recorded."""
+    try:   # (a bare `import launch` could find this repository's launch/ directory)
+        importlib.import_module('launch_ros.actions')
+    except ImportError as exc:
+        pytest.skip(f'launch_ros is not installed (not installable from PyPI: {exc}); the launch file is '
+                    'checked without it by test_installed_launch_file_names_installed_executables')
+    env = dict(procs.env or os.environ)
+    env['PYTHONPATH'] = ros_run_env(colcon_install)['PYTHONPATH']
+    env['AMENT_PREFIX_PATH'] = os.pathsep.join(
+        [str(colcon_install), *filter(None, os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep))])
+    params_file = tmp_path / 'short.yaml'
+    params_file.write_text('/**/plant:\n  ros__parameters:\n    duration: 1.0\n')
+    bag_dir = tmp_path / 'bag'
+    script = ('import sys\n'
+              'from launch import LaunchService\n'
+              'from launch.actions import IncludeLaunchDescription\n'
+              'from launch.launch_description_sources import PythonLaunchDescriptionSource\n'
+              'service = LaunchService()\n'
+              'service.include_launch_description(IncludeLaunchDescription(\n'
+              '    PythonLaunchDescriptionSource(sys.argv[1]), launch_arguments=[\n'
+              '        ("params_file", sys.argv[2]), ("bag", sys.argv[3]), ("clock_mode", "lockstep")]))\n'
+              'sys.exit(service.run())\n')
+    launch_file = colcon_install / 'share' / PKG / 'launch' / 'sil.launch.py'
+    run = procs.start([sys.executable, '-c', script, str(launch_file), str(params_file), str(bag_dir)],
+                      name='launch', env=env, cwd=tmp_path)
+    assert run.wait(timeout=120) == 0, run.output()
+    assert 'run complete: cycles=100,' in run.output(), run.output()
+    from flexsat_ros import bag_run
+    recorded, values = bag_run.load(str(bag_dir))
+    assert values['duration'] == 1.0 and values['clock_mode'] == 'lockstep'
+    assert len(recorded.u) == 100

@@ -101,10 +101,9 @@ def usage(node_name: str) -> str:
     lines = [f'usage: {node_name} [-h] [--ros-args [-p NAME:=VALUE]... [--params-file FILE] '
              '[-r __ns:=/NAMESPACE] [-r __node:=NAME]]',
              '',
-             f'The flexsat_ros {node_name} node (ROS 2). Its parameters, set at start with '
-             '--ros-args -p NAME:=VALUE or a params file',
-             f'("{node_name}:" or "/**/{node_name}:" section), the live ones also at run time '
-             f'(ros2 param set /{node_name} NAME VALUE):',
+             f'The flexsat_ros {node_name} node (ROS 2). Its parameters are set at start with',
+             f'--ros-args -p NAME:=VALUE or a params file ("/**/{node_name}:" section, any namespace),',
+             f'the live ones also while it runs (ros2 param set /{node_name} NAME VALUE):',
              '']
     table = [p for p in params.TABLE if p.node == node_name]
     width = max((len(p.name) for p in table), default=0)
@@ -112,8 +111,9 @@ def usage(node_name: str) -> str:
         default = str(p.default).lower() if isinstance(p.default, bool) else p.default
         unit = '' if p.unit == '-' else f' [{p.unit}]'
         lines.append(f'  {p.name:<{width}}  {p.description}{unit}')
+        symbol = '' if p.symbol == '-' else f'; paper: {p.symbol}'
         lines.append(f'  {"":<{width}}  default {default}; accepted: {p.range_text()}; '
-                     f'{"live" if p.live else "read-only while running"}')
+                     f'{"live" if p.live else "read-only while running"}{symbol}')
     lines += ['', 'options:', '  -h, --help  show this help and exit (before --ros-args)',
               '  --ros-args  ROS arguments: -p NAME:=VALUE, --params-file FILE, -r FROM:=TO, '
               '--log-level LEVEL']

@@ -1,0 +1,120 @@
+"""Packaging without colcon: `pip install -e .` in a venv that already has `wheel`, node --help,
+and launch/sil.launch.py read without the launch packages (tests/test_colcon.py covers colcon).
+"""
+import ast
+import os
+import runpy
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from flexsat_ros import interface, params
+from flexsat_ros.nodes.parameters import wants_help
+from flexsat_ros.tools import sil
+
+REPO = Path(__file__).resolve().parents[1]
+LAUNCH = REPO / 'launch' / 'sil.launch.py'
+SOURCES = ('pyproject.toml', 'setup.py', 'setup.cfg', 'package.xml', 'resource', 'flexsat_ros', 'config',
+           'launch')
+CONSOLE_SCRIPTS = ('flexsat', *interface.NODES)
+
+
+@pytest.mark.slow
+def test_pip_editable_install_with_wheel_present_puts_the_commands_in_bin(tmp_path):
+    """pip 23.2 with setuptools 65 and `wheel` importable takes `setup.py develop` unless
+    pyproject.toml names a build system; there setup.cfg's [develop] script_dir would put the
+    commands in venv/lib/flexsat_ros. The PEP 660 path must put them in venv/bin."""
+    src = tmp_path / 'src'
+    src.mkdir()
+    ignore = shutil.ignore_patterns('__pycache__', '*.pyc', '*.egg-info')
+    for name in SOURCES:
+        path = REPO / name
+        (shutil.copytree(path, src / name, ignore=ignore) if path.is_dir()
+         else shutil.copy2(path, src / name))
+    venv = tmp_path / 'venv'
+    subprocess.run([sys.executable, '-m', 'venv', str(venv)], check=True, timeout=120)
+    python = venv / 'bin' / 'python'
+    pip = [str(python), '-m', 'pip', 'install', '--disable-pip-version-check', '-q']
+    subprocess.run([*pip, 'wheel'], check=True, timeout=120, capture_output=True)
+    run = subprocess.run([*pip, '--no-deps', '-e', str(src)], timeout=300, capture_output=True,
+                         text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
+    missing = [exe for exe in CONSOLE_SCRIPTS if not os.access(venv / 'bin' / exe, os.X_OK)]
+    assert not missing, f'not in {venv}/bin: {missing}; {venv}/lib holds {os.listdir(venv / "lib")}'
+    assert not (venv / 'lib' / 'flexsat_ros').exists()
+    assert f'#!{python}' in (venv / 'bin' / 'flexsat').read_text().splitlines()[0]
+
+
+@pytest.mark.ros
+def test_node_help_prints_usage_and_exits():
+    """`<node> --help` prints its usage (loop nodes: every table parameter) and starts nothing."""
+    env = dict(os.environ, PYTHONUNBUFFERED='1')
+    runs = {node: subprocess.Popen([sys.executable, '-m', module, '--help'], env=env,
+                                   stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True)
+            for node, module in interface.NODES.items()}
+    for node, proc in runs.items():
+        try:
+            out, err = proc.communicate(timeout=60)
+        finally:
+            proc.kill()
+        assert proc.returncode == 0, f'{node} --help: {err}'
+        assert out.startswith('usage:'), f'{node} --help printed {out[:200]!r}'
+        assert 'error' not in err.lower() and '[INFO]' not in out + err, f'{node} started: {err}'
+        if node in interface.LOOP_NODES:
+            assert out.startswith(f'usage: {node} [-h] [--ros-args')
+            for p in params.TABLE:
+                if p.node == node:
+                    assert f'  {p.name}  ' in out and p.range_text() in out, f'{node}: {p.name}'
+                else:
+                    assert f'  {p.name}  ' not in out
+
+
+def test_help_only_before_ros_args():
+    assert wants_help(['plant', '--help']) and wants_help(['plant', '-h', '--ros-args', '-p', 'a:=1'])
+    assert not wants_help(['plant', '--ros-args', '-r', '__node:=--help'])
+    assert not wants_help(['plant'])
+
+
+def launch_module() -> dict:
+    """The launch file's globals, loaded as `ros2 launch` loads it (without calling anything)."""
+    return runpy.run_path(str(LAUNCH))
+
+
+def test_launch_file_declares_its_arguments_and_imports_launch_only_when_launched():
+    tree = ast.parse(LAUNCH.read_text())
+    top_imports = {alias.name.split('.')[0] for node in tree.body if isinstance(node, ast.Import)
+                   for alias in node.names}
+    top_imports |= {node.module.split('.')[0] for node in tree.body if isinstance(node, ast.ImportFrom)}
+    assert not top_imports & {'launch', 'launch_ros', 'ament_index_python'}, top_imports
+    functions = {node.name: node for node in tree.body if isinstance(node, ast.FunctionDef)}
+    generate = functions['generate_launch_description']
+    inner = {(n.module, a.name) for n in ast.walk(generate) if isinstance(n, ast.ImportFrom) for a in n.names}
+    assert {('launch_ros.actions', 'Node'), ('launch.actions', 'DeclareLaunchArgument')} <= inner
+    calls = [n for n in ast.walk(generate) if isinstance(n, ast.Call) and getattr(n.func, 'id', '') == 'Node']
+    assert len(calls) == 1
+    keywords = {k.arg: k.value for k in calls[0].keywords}
+    assert ast.unparse(keywords['package']) == 'PACKAGE' and ast.unparse(keywords['executable']) == 'executable'
+    module = launch_module()
+    assert module['PACKAGE'] == 'flexsat_ros'
+    assert set(module['ARGUMENTS']) == {'params_file', 'bag', 'clock_mode'}
+
+
+def test_launch_plan_is_the_sil_node_set(tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, 'tempdir', str(tmp_path))     # where plan() writes run files
+    plan = launch_module()['plan']
+    bag_dir = str(tmp_path / 'bag')
+    nodes = plan(str(REPO / 'config' / 'A2.yaml'), bag_dir, 'realtime')
+    assert list(nodes) == ['recorder', *interface.LOOP_NODES]
+    assert set(nodes) <= set(interface.NODES)
+    run_file = nodes['plant'][nodes['plant'].index('--params-file') + 1]
+    assert nodes == sil.node_arguments(run_file, bag_dir=bag_dir, case='A2')
+    values = params.resolve(run_file)
+    assert values == params.resolve(str(REPO / 'config' / 'A2.yaml'), ['clock_mode:=realtime'])
+    assert params.resolve(plan(str(REPO / 'config' / 'A2.yaml'))['plant'][2])['clock_mode'] == 'lockstep'
+    with pytest.raises(params.ParameterError, match='clock_mode'):
+        plan(str(REPO / 'config' / 'A1.yaml'), bag_dir, 'sometimes')
