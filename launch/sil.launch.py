@@ -7,8 +7,9 @@ then clock_mode if given), checked, and written to one run file that every node 
 recorder embeds in the bag. The node list comes from flexsat_ros.interface and each node's arguments
 from flexsat_ros.tools.sil.node_arguments, so this file and `flexsat sil` start the same processes.
 When the plant has flown its duration the launch shuts down, and the recorder finalizes the bag.
-Inside a namespace (PushRosNamespace, or a GroupAction in an including launch file) the parameters
-still apply: the run file's sections are '/**/node'.
+Included in a namespace (a GroupAction with PushRosNamespace('sat1')) the parameters still apply,
+the run file's sections being '/**/node'; with more than one spacecraft on a domain, add
+SetRemap(src='/clock', dst='clock') there too, so each set keeps its own sim clock (/sat1/clock).
 """
 import os
 import tempfile
