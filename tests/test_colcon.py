@@ -207,13 +207,13 @@ def test_launch_file_flies_a_recorded_run(colcon_install, procs, tmp_path):
     params_file.write_text('/**/plant:\n  ros__parameters:\n    duration: 1.0\n')
     bag_dir = tmp_path / 'bag'
     script = ('import sys\n'
-              'from launch import LaunchService\n'
+              'from launch import LaunchDescription, LaunchService\n'
               'from launch.actions import IncludeLaunchDescription\n'
               'from launch.launch_description_sources import PythonLaunchDescriptionSource\n'
               'service = LaunchService()\n'
-              'service.include_launch_description(IncludeLaunchDescription(\n'
+              'service.include_launch_description(LaunchDescription([IncludeLaunchDescription(\n'
               '    PythonLaunchDescriptionSource(sys.argv[1]), launch_arguments=[\n'
-              '        ("params_file", sys.argv[2]), ("bag", sys.argv[3]), ("clock_mode", "lockstep")]))\n'
+              '        ("params_file", sys.argv[2]), ("bag", sys.argv[3]), ("clock_mode", "lockstep")])]))\n'
               'sys.exit(service.run())\n')
     launch_file = colcon_install / 'share' / PKG / 'launch' / 'sil.launch.py'
     run = procs.start([sys.executable, '-c', script, str(launch_file), str(params_file), str(bag_dir)],
