@@ -21,7 +21,7 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from .parameters import StartupParameterError
+from .parameters import StartupParameterError, usage, wants_help
 
 SPIN_TIMEOUT = 0.1   # s: how often a spinning node looks at its stop condition
 
@@ -51,6 +51,9 @@ def run_node(name: str, factory, args=None, *, until=None, executor: str = 'even
 
     Returns the exit status: 0, 2 for a bad startup parameter, or what ``node.exit_status`` holds.
     """
+    if wants_help(args):
+        print(usage(name))
+        return 0
     stop = _StopFlag()
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
