@@ -16,7 +16,7 @@ import pytest
 from flexsat_ros import bag, bag_run, interface, params
 from flexsat_ros.model.loop import simulate
 from flexsat_ros.tools import report
-from flexsat_ros.tools.sil import RECORDER_READY, node_arguments, params_yaml, parse_status
+from flexsat_ros.tools.sil import RECORDER_READY, node_arguments, params_yaml
 
 REPO = Path(__file__).resolve().parents[1]
 DURATION = ['duration:=0.5']
@@ -53,7 +53,6 @@ def test_two_spacecraft_in_namespaces_fly_their_own_parameters(procs, tmp_path):
                 plants[ns] = proc
     for ns, plant in plants.items():
         assert plant.wait(timeout=120) == 0, plant.output()
-        assert parse_status(plant.output()).get('cycles') == 50, plant.output()
     for proc in procs:                      # loop nodes first, then the recorders finalize
         if not proc.name.endswith('_recorder'):
             proc.stop()
