@@ -22,7 +22,7 @@ import yaml
 from . import bag as bagmod
 from . import interface as m
 from . import params
-from .tools.report import Trajectory
+from .tools.report import Trajectory, deflection_at_Lb
 
 RUN_PARAMS_KEY, RUN_CASE_KEY = m.BAG_RUN_PARAMS, m.BAG_CASE
 ROLES = {role: t.name for role, t in m.ROLES.items()}
@@ -191,10 +191,10 @@ def load_run(bag_dir) -> RecordedRun:
     V = np.array([[ref[t].vector.x, ref[t].vector.y, ref[t].vector.z] for t in t_x], dtype=float)
     u = np.array([torque[t].wrench.torque.z for t in t_u], dtype=float)
     S = np.array([state[t].position[:5] for t in t_u], dtype=float)
+    values, found = run_parameters(bag_dir)
     tr = Trajectory(t=np.array(t_x, dtype=float) * 1e-9, psi=X[:, 0], v=V, tip=X[:, N + 1],
                     modes=X[:, 1:N + 1], t_u=np.array(t_u, dtype=float) * 1e-9, u=u, e=S[:, 0],
-                    ky_hat=S[:, 1], U_hat=S[:, 2:5])
-    values, found = run_parameters(bag_dir)
+                    ky_hat=S[:, 1], U_hat=S[:, 2:5], delta_Lb=deflection_at_Lb(X[:, 1:N + 1], values))
     if not found:   # what the streams tell
         values['num_modes'] = N
         if len(t_x) > 1:

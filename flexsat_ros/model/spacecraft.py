@@ -68,6 +68,21 @@ def tip_shape(num_modes: int) -> np.ndarray:
     return 1.0 - (-1.0) ** i + 0.5 * (-1.0) ** (i + 1) * (i * math.pi) ** 2
 
 
+def deflection_shape(num_modes: int, x: float, Lb: float) -> np.ndarray:
+    """phi_i(x) of eq. (46), so that the deflection x metres along the beam (x = l - r) is this . p."""
+    phi, _ = _phi(np.arange(1, num_modes + 1, dtype=float), np.array([float(x)]), Lb)
+    return phi[:, 0]
+
+
+def shape_at_Lb(sp: SpacecraftParams) -> np.ndarray:
+    """phi_i(Lb - r): eq. (1) read at l = Lb (1 m short of the tip for the paper's r = 1 m).
+
+    The paper's reported peak "tip" deflections match this reading, not the tip l = r + Lb
+    (docs/reproduction.md); the physical tip remains ``tip_shape``.
+    """
+    return deflection_shape(sp.num_modes, sp.Lb - sp.r, sp.Lb)
+
+
 def modal_integrals(sp: SpacecraftParams, nodes: int | None = None):
     """(Mpp, m_psip, Kpp, Cpp) of eq. (3) by Gauss-Legendre quadrature on [0, Lb].
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from .. import params
 from ..interface import NODES
+from .report import PlotPathError
 
 # `flexsat record` runs the recorder node; the other node commands carry the node's name.
 NODE_COMMANDS = {('record' if name == 'recorder' else name): module for name, module in NODES.items()}
@@ -39,6 +40,7 @@ def _cmd_sim(a) -> int:
     from ..model.integrate import NonFiniteError
     from ..model.loop import simulate
 
+    a.plot = report.plot_path(a.plot)
     values = params.resolve(a.params_file, a.assignments)
     try:
         with np.errstate(over='ignore', invalid='ignore'):   # divergence is reported below, once
@@ -49,7 +51,7 @@ def _cmd_sim(a) -> int:
     m = report.metrics(tr)
     case = params.case_name(a.params_file)
     if a.plot:
-        report.plot(tr, a.plot, title=f'flexsat sim {case}')
+        report.plot(tr, a.plot, title=f'flexsat sim {case}', case=case)
     if a.json:
         print(json.dumps({'case': case, **m, **({'plot': a.plot} if a.plot else {})}))
     else:
@@ -105,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     try:
         return a.func(a)
-    except (params.ParameterError, UsageError) as exc:
+    except (params.ParameterError, UsageError, PlotPathError) as exc:
         print(f'flexsat {a.command}: error: {exc}', file=sys.stderr)
         return 2
 

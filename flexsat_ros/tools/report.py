@@ -7,17 +7,25 @@ loop (``from_loop``) or from a bag (``flexsat_ros.bag_run``), so `flexsat sim`, 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
-# What the paper reports for its runs (model.md, Figs. 2-5); None where it gives no number.
+from ..model.spacecraft import SpacecraftParams, shape_at_Lb
+
+# What the paper reports for its runs (Figs. 2-5, Section 4 text); None where it gives no number.
+# 'max_abs_deflection' is the paper's "maximum tip deflection": it matches our max_abs_deflection_at_Lb
+# (eq. 1 read at l = Lb), not max_abs_tip_deflection at l = r + Lb (docs/reproduction.md).
 PAPER = {
-    'A1': {'max_abs_pitch_error_deg': 1.25e-4, 'max_abs_torque': 21.63, 'max_abs_tip_deflection': 1.54},
-    'A2': {'max_abs_pitch_error_deg': 0.4, 'max_abs_torque': 69.3, 'max_abs_tip_deflection': 1.66},
-    'A3': {'max_abs_pitch_error_deg': None, 'max_abs_torque': None, 'max_abs_tip_deflection': 1.6},
-    'A4': {'max_abs_pitch_error_deg': None, 'max_abs_torque': None, 'max_abs_tip_deflection': 1.54},
+    'A1': {'max_abs_pitch_error_deg': 1.25e-4, 'max_abs_torque': 21.63, 'max_abs_deflection': 1.54},
+    'A2': {'max_abs_pitch_error_deg': 0.4, 'max_abs_torque': 69.3, 'max_abs_deflection': 1.66},
+    'A3': {'max_abs_pitch_error_deg': None, 'max_abs_torque': None, 'max_abs_deflection': 1.6},
+    'A4': {'max_abs_pitch_error_deg': None, 'max_abs_torque': None, 'max_abs_deflection': 1.54},
 }
+# metric key -> the PAPER key it is compared with
+PAPER_KEY = {'max_abs_torque': 'max_abs_torque', 'max_abs_pitch_error_deg': 'max_abs_pitch_error_deg',
+             'max_abs_tip_deflection': 'max_abs_deflection', 'max_abs_deflection_at_Lb': 'max_abs_deflection'}
 
 
 @dataclass
@@ -32,11 +40,19 @@ class Trajectory:
     e: np.ndarray         # tracking error [rad/s], K
     ky_hat: np.ndarray    # K
     U_hat: np.ndarray     # K x 3
+    delta_Lb: np.ndarray  # deflection at l = Lb (x = Lb - r) [m], K + 1: the paper's reading of eq. (1)
+
+
+def deflection_at_Lb(modes: np.ndarray, values: dict) -> np.ndarray:
+    """delta(l = Lb) on each row of p, for the beam of the run's parameters."""
+    return modes @ shape_at_Lb(SpacecraftParams.from_params(values))
 
 
 def from_loop(r) -> Trajectory:
     N = r.num_modes
-    return Trajectory(r.t, r.X[:, 0], r.v, r.tip, r.X[:, 1:N + 1], r.t[:-1], r.u, r.e, r.ky_hat, r.U_hat)
+    modes = r.X[:, 1:N + 1]
+    return Trajectory(r.t, r.X[:, 0], r.v, r.tip, modes, r.t[:-1], r.u, r.e, r.ky_hat, r.U_hat,
+                      deflection_at_Lb(modes, r.values))
 
 
 def metrics(tr: Trajectory) -> dict:
@@ -44,6 +60,7 @@ def metrics(tr: Trajectory) -> dict:
     return {
         'max_abs_torque': float(np.max(np.abs(tr.u))),
         'max_abs_tip_deflection': float(np.max(np.abs(tr.tip))),
+        'max_abs_deflection_at_Lb': float(np.max(np.abs(tr.delta_Lb))),
         'max_abs_tracking_error': float(np.max(np.abs(tr.e))),
         'max_abs_pitch_error': float(np.max(np.abs(pitch_err))),
         'max_abs_pitch_error_deg': math.degrees(float(np.max(np.abs(pitch_err)))),
@@ -62,6 +79,7 @@ def summary_text(m: dict, case: str | None = None) -> str:
     paper = PAPER.get(case or '', {})
     rows = [('max |u|', 'N m', 'max_abs_torque'),
             ('max |tip deflection|', 'm', 'max_abs_tip_deflection'),
+            ('max |delta(l = Lb)|', 'm', 'max_abs_deflection_at_Lb'),
             ('max |psi - v2|', 'deg', 'max_abs_pitch_error_deg'),
             ('max |e|', 'rad/s', 'max_abs_tracking_error'),
             ('final pitch', 'rad', 'final_pitch'),
@@ -71,19 +89,86 @@ def summary_text(m: dict, case: str | None = None) -> str:
     head = f'{"quantity":<24}{"unit":<8}{"this run":>14}{"paper " + (case or ""):>14}'
     lines = [head, '-' * len(head)]
     for label, unit, key in rows:
-        ref = paper.get(key)
+        ref = paper.get(PAPER_KEY.get(key, ''))
         lines.append(f'{label:<24}{unit:<8}{m[key]:>14.6g}{"" if ref is None else f"{ref:.4g}":>14}')
     U = ', '.join(f'{x:.4g}' for x in m['U_hat_final'])
     lines.append(f'{"final U_hat":<24}{"N m":<8}{U:>28}')
+    if paper:
+        lines.append("paper's peak deflection beside both readings of eq. (1): the tip l = r + Lb, and "
+                     'l = Lb, the one its A1-A4 values match (docs/reproduction.md)')
     return '\n'.join(lines)
 
 
-def plot(tr: Trajectory, path: str, title: str = '') -> None:
-    """A figure in the spirit of the paper's Fig. 2, written to ``path`` (PNG, PDF or SVG)."""
+class PlotPathError(ValueError):
+    """A figure path that cannot be written: reported before any run starts."""
+
+
+def _formats() -> set[str]:
+    from matplotlib.backend_bases import FigureCanvasBase
+    # pgf needs a LaTeX installation, raw and rgba are pixel dumps rather than figures
+    return set(FigureCanvasBase.get_supported_filetypes()) - {'pgf', 'raw', 'rgba'}
+
+
+def plot_path(path: str | None) -> str | None:
+    """The path a figure for ``path`` will be written to, checked before any work starts.
+
+    PlotPathError if the directory does not exist or is not writable, or the extension is not one
+    matplotlib writes. An existing file is never overwritten: the next free name is returned instead
+    (fig.png -> fig-2.png, fig-3.png, ...). None stays None (no figure asked for).
+    """
+    if path is None:
+        return None
+    folder = os.path.dirname(os.path.abspath(path))
+    stem, ext = os.path.splitext(path)
+    formats = _formats()
+    if ext.lower().lstrip('.') not in formats:
+        raise PlotPathError(f'figure {path}: extension {repr(ext) if ext else "(none)"} is not one matplotlib writes; '
+                            f'accepted: {", ".join(sorted(formats))}')
+    if not os.path.isdir(folder):
+        raise PlotPathError(f'figure {path}: directory {folder} does not exist')
+    if not os.access(folder, os.W_OK):
+        raise PlotPathError(f'figure {path}: directory {folder} is not writable')
+    if os.path.isdir(path):
+        raise PlotPathError(f'figure {path}: is a directory')
+    n = 1
+    free = path
+    while os.path.exists(free):
+        n += 1
+        free = f'{stem}-{n}{ext}'
+    return free
+
+
+def _plot_readable(ax, t, y, name: str, unit: str) -> None:
+    """Plot y; if it barely moves about a large value, plot y - y(0) and say so on the axis."""
+    y = np.asarray(y, dtype=float)
+    scale = float(np.max(np.abs(y))) if y.size else 0.0
+    if y.size and 0.0 < np.ptp(y) < 1e-3 * scale:
+        ax.plot(t, y - y[0])
+        ax.set_ylabel(f'{name} - ({y[0]:.6g}) [{unit}]')
+    else:
+        ax.plot(t, y)
+        ax.set_ylabel(f'{name} [{unit}]')
+
+
+def _mark_paper(ax, value, text: str) -> None:
+    """The paper's reported peak as dotted lines at +-value."""
+    if value is None:
+        return
+    ax.axhline(value, color='k', ls=':', lw=1.2, label=f'paper: {text} = {value:g}')
+    ax.axhline(-value, color='k', ls=':', lw=1.2)
+
+
+def plot(tr: Trajectory, path: str, title: str = '', case: str | None = None) -> None:
+    """A figure in the spirit of the paper's Fig. 2, written to ``path`` (PNG, PDF, SVG, ...).
+
+    With ``case`` one of PAPER's, the paper's reported peaks are drawn on their panels. ``path`` is
+    written as given (``plot_path`` chooses a free name beforehand).
+    """
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
 
+    paper = PAPER.get(case or '', {})
     fig, axes = plt.subplots(4, 2, figsize=(11, 11), sharex=True)
     ax = axes.ravel()
     ax[0].plot(tr.t, tr.psi, label='psi')
@@ -91,27 +176,34 @@ def plot(tr: Trajectory, path: str, title: str = '') -> None:
     ax[0].set_ylabel('pitch [rad]')
     ax[0].legend(loc='lower right')
     ax[1].plot(tr.t, np.degrees(tr.psi - tr.v[:, 1]))
+    _mark_paper(ax[1], paper.get('max_abs_pitch_error_deg'), 'max |psi - v2|')
     ax[1].set_ylabel('psi - v2 [deg]')
     ax[2].plot(tr.t_u, tr.e)
     ax[2].set_ylabel('e [rad/s]')
-    ax[3].plot(tr.t, tr.tip)
-    ax[3].set_ylabel('tip deflection [m]')
+    ax[3].plot(tr.t, tr.tip, label='tip (l = r + Lb)')
+    ax[3].plot(tr.t, tr.delta_Lb, '--', lw=0.9, label='delta at l = Lb')
+    _mark_paper(ax[3], paper.get('max_abs_deflection'), 'max |delta|')
+    ax[3].set_ylabel('deflection [m]')
     ax[4].plot(tr.t_u, tr.u)
+    _mark_paper(ax[4], paper.get('max_abs_torque'), 'max |u|')
     ax[4].set_ylabel('u [N m]')
-    ax[5].plot(tr.t_u, tr.ky_hat)
-    ax[5].set_ylabel('ky_hat')
+    _plot_readable(ax[5], tr.t_u, tr.ky_hat, 'ky_hat', 'N m s')
     for i in range(3):
         ax[6].plot(tr.t_u, tr.U_hat[:, i], label=f'U_hat_{i + 1}')
-    ax[6].set_ylabel('U_hat')
+    ax[6].set_ylabel('U_hat [N m/rad; U_hat_3 N m s/rad]')
     ax[6].legend(loc='best')
     for i in range(tr.modes.shape[1]):
         ax[7].plot(tr.t, tr.modes[:, i], label=f'p{i + 1}', lw=0.8)
     ax[7].set_ylabel('modes p_i [m]')
     if tr.modes.shape[1] <= 8:
         ax[7].legend(loc='best', fontsize='small')
+    for a in ax[1:5]:
+        if a.get_legend_handles_labels()[0]:
+            a.legend(loc='best', fontsize='small')
     for a in ax[6:]:
         a.set_xlabel('t [s]')
     for a in ax:
+        a.ticklabel_format(axis='y', useOffset=False)
         a.grid(True, alpha=0.3)
     if title:
         fig.suptitle(title)
@@ -135,6 +227,7 @@ def run(a) -> int:
     from .. import bag_run
     from ..bag import BagError
 
+    a.out = plot_path(a.out)
     try:
         rec = bag_run.load_run(a.bag)
     except BagError as exc:   # missing, corrupt, not a flexsat run: one line, status 2

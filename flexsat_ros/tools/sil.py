@@ -179,6 +179,7 @@ def add_arguments(p) -> None:
 def run(a) -> int:
     from .. import bag_run
     from . import report
+    a.plot = report.plot_path(a.plot)
     assignments = list(a.assignments) + ([f'clock_mode:={a.mode}'] if a.mode else [])
     values = params.resolve(a.params_file, assignments)
     case = params.case_name(a.params_file)
