@@ -15,8 +15,8 @@ from flexsat_ros.model.integrate import NonFiniteError
 from flexsat_ros.model.loop import num_samples, period_ns, simulate
 
 REPO = Path(__file__).resolve().parents[1]
-JSON_KEYS = ('max_abs_torque', 'max_abs_tip_deflection', 'max_abs_tracking_error', 'max_abs_pitch_error',
-             'final_pitch', 'final_tip_deflection', 'ky_hat_final', 'U_hat_final')
+JSON_KEYS = ('max_abs_torque', 'max_abs_tip_deflection', 'max_abs_deflection_at_Lb', 'max_abs_tracking_error',
+             'max_abs_pitch_error', 'final_pitch', 'final_tip_deflection', 'ky_hat_final', 'U_hat_final')
 
 
 def run_a1(**changes):
@@ -36,6 +36,9 @@ def test_a1_matches_the_paper(a1):
     r, m = a1
     assert m['max_abs_torque'] == pytest.approx(21.63, rel=0.02)
     assert m['max_abs_tip_deflection'] == pytest.approx(1.54, rel=0.10)
+    # the paper's 1.54 m is eq. (1) read at l = Lb; the physical tip l = r + Lb is 1.615 m (reproduction.md)
+    assert m['max_abs_deflection_at_Lb'] == pytest.approx(1.54, rel=0.005)
+    assert m['max_abs_tip_deflection'] == pytest.approx(1.615, rel=0.005)
     assert abs(math.degrees(m['final_pitch'] - 1.0)) < 0.01
     assert abs(m['final_tip_deflection']) < 0.01
     # the paper's "tracking error" 1.25e-4 deg reads as psi - v2 with lam = 100 (model.md)
@@ -211,3 +214,79 @@ def test_reproduce_script_smoke(tmp_path):
     for case in ('| A1 |', '| A2 |', '| A3 |', '| A4 |', '| divide |', '| multiply |', '| mixed |'):
         assert case in text
     assert (tmp_path / 'sweep_A2.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+def test_deflection_at_Lb_from_a_bag_equals_sim():
+    """bag_run.load gives the modes, so a recorded run reports delta(l = Lb) like `flexsat sim` does."""
+    from flexsat_ros import bag_run
+    tr, values = bag_run.load(REPO / 'bags' / 'sample_A1')
+    _, m = run_a1(duration=20.0)
+    got = report.metrics(tr)
+    assert got['max_abs_deflection_at_Lb'] == pytest.approx(m['max_abs_deflection_at_Lb'], rel=1e-9)
+    assert got['max_abs_tip_deflection'] == pytest.approx(m['max_abs_tip_deflection'], rel=1e-9)
+    assert 1.5 < got['max_abs_deflection_at_Lb'] < got['max_abs_tip_deflection']
+
+
+def test_summary_puts_the_paper_beside_both_deflections(a1):
+    text = report.summary_text(a1[1], 'A1')
+    tip, at_Lb = (next(line for line in text.splitlines() if line.startswith(label))
+                  for label in ('max |tip deflection|', 'max |delta(l = Lb)|'))
+    assert tip.split()[-1] == at_Lb.split()[-1] == '1.54'
+
+
+# --- --plot / --out: checked before any work, never overwritten -----------------------------------------------
+def flexsat_main(capsys, *args):
+    """`flexsat ARGS` in this process: (exit status, stdout, stderr)."""
+    from flexsat_ros.tools import cli
+    status = cli.main(list(args))
+    out = capsys.readouterr()
+    return status, out.out, out.err
+
+
+def _one_line_exit_2(result, *needles):
+    status, out, err = result
+    assert status == 2, out + err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and out == '', err
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+
+
+def test_plot_path_check():
+    with pytest.raises(report.PlotPathError, match='does not exist'):
+        report.plot_path('/no/such/dir/a.png')
+    with pytest.raises(report.PlotPathError, match="'.xyz'"):
+        report.plot_path('a.xyz')
+    with pytest.raises(report.PlotPathError, match='(none)'):
+        report.plot_path('figure')
+    assert report.plot_path(None) is None
+
+
+def test_plot_into_missing_directory_or_unknown_format_fails_before_the_run(tmp_path, capsys):
+    """The check comes first: a run that would diverge (45 Hz) is never started."""
+    diverging = ('-p', 'rate_hz:=45', '-p', 'duration:=30')
+    _one_line_exit_2(flexsat_main(capsys, 'sim', *diverging, '--plot', str(tmp_path / 'no' / 'a.png')),
+                     'flexsat sim: error:', 'does not exist')
+    _one_line_exit_2(flexsat_main(capsys, 'sim', *diverging, '--plot', str(tmp_path / 'a.xyz')), "'.xyz'", 'png')
+    # report: the figure path is checked before the bag is opened
+    _one_line_exit_2(flexsat_main(capsys, 'report', str(tmp_path / 'no_bag'), '--out', str(tmp_path / 'a.docx')),
+                     'flexsat report: error:', "'.docx'")
+    # sil: before any process starts, so no bag is made
+    bag = tmp_path / 'bag'
+    _one_line_exit_2(flexsat_main(capsys, 'sil', '--bag', str(bag), '--plot', str(tmp_path / 'no' / 'a.png')),
+                     'flexsat sil: error:', 'does not exist')
+    assert not bag.exists()
+
+
+def test_plot_never_overwrites(tmp_path, capsys):
+    first = tmp_path / 'sim_A1.png'
+    first.write_bytes(b'keep me')
+    (tmp_path / 'sim_A1-2.png').write_bytes(b'and me')
+    status, out, err = flexsat_main(capsys, 'sim', '-p', 'duration:=1.0', '--plot', str(first), '--json')
+    assert status == 0, err
+    written = tmp_path / 'sim_A1-3.png'
+    assert json.loads(out)['plot'] == str(written)
+    assert first.read_bytes() == b'keep me' and (tmp_path / 'sim_A1-2.png').read_bytes() == b'and me'
+    assert written.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    status, out, _ = flexsat_main(capsys, 'sim', '-p', 'duration:=1.0', '--plot', str(first))
+    assert status == 0 and f'figure: {tmp_path / "sim_A1-4.png"}' in out
