@@ -213,7 +213,9 @@ def test_reproduce_script_smoke(tmp_path):
     assert 'SMOKE RUN' in text
     for case in ('| A1 |', '| A2 |', '| A3 |', '| A4 |', '| divide |', '| multiply |', '| mixed |'):
         assert case in text
-    assert (tmp_path / 'sweep_A2.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    for name in ('sweep_A2.png', 'fig_A1.png', 'fig_A2.png', 'fig_A3.png', 'fig_A4.png'):
+        assert (tmp_path / name).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n', name
+    assert 'ours: δ at l = L_b' in text and 'max_abs_deflection_at_Lb' in text
 
 
 def test_deflection_at_Lb_from_a_bag_equals_sim():
