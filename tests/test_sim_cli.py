@@ -290,5 +290,4 @@ def test_plot_never_overwrites(tmp_path, capsys):
     assert json.loads(out)['plot'] == str(written)
     assert first.read_bytes() == b'keep me' and (tmp_path / 'sim_A1-2.png').read_bytes() == b'and me'
     assert written.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
-    status, out, _ = flexsat_main(capsys, 'sim', '-p', 'duration:=1.0', '--plot', str(first))
-    assert status == 0 and f'figure: {tmp_path / "sim_A1-4.png"}' in out
+    assert report.plot_path(str(first)) == str(tmp_path / 'sim_A1-4.png')

@@ -22,7 +22,7 @@ import scipy.optimize
 
 from flexsat_ros import params
 from flexsat_ros.model.loop import PlantModel, simulate
-from flexsat_ros.model.spacecraft import Spacecraft, SpacecraftParams, deflection_shape
+from flexsat_ros.model.spacecraft import Spacecraft, SpacecraftParams, deflection_shape, shape_at_Lb, tip_shape
 
 NOMINAL = SpacecraftParams()
 CANTILEVER_BETA_L = (1.8751, 4.6941, 7.8548)
@@ -180,6 +180,17 @@ def test_assumed_modes_converge_to_the_exact_hub_beam_frequencies(J1):
         prev = w
     M, K, _ = finite_elements(sp, 16)
     np.testing.assert_allclose(natural_frequencies(M, K), exact, rtol=1e-4)
+
+
+def test_deflection_shapes():
+    """deflection_shape is phi_i(x): zero at the clamp, tip_shape at x = Lb, shape_at_Lb at x = Lb - r."""
+    np.testing.assert_allclose(deflection_shape(12, NOMINAL.Lb, NOMINAL.Lb), tip_shape(12), rtol=1e-12)
+    np.testing.assert_array_equal(deflection_shape(12, 0.0, NOMINAL.Lb), np.zeros(12))
+    sp = NOMINAL.with_(num_modes=3, r=2.5)
+    x = sp.Lb - sp.r
+    a = np.arange(1, 4) * math.pi * x / sp.Lb
+    np.testing.assert_allclose(shape_at_Lb(sp), 1 - np.cos(a) + 0.5 * (-1.0) ** np.arange(2, 5) * a ** 2,
+                               rtol=1e-12)
 
 
 @pytest.fixture(scope='module')

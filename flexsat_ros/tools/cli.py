@@ -75,7 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser('sim', help='run the offline closed loop and print its summary')
     _add_param_options(p)
     p.add_argument('--json', action='store_true', help='print one JSON object')
-    p.add_argument('--plot', metavar='FILE.png', help='write the paper-style figure')
+    p.add_argument('--plot', metavar='FILE.png', help='write the paper-style figure; an existing file is kept '
+                   'and the next free name (FILE-2.png, ...) is written and printed')
     p.set_defaults(func=_cmd_sim)
 
     p = sub.add_parser('params', help='print the parameter table (Markdown)')

@@ -215,7 +215,8 @@ def plot(tr: Trajectory, path: str, title: str = '', case: str | None = None) ->
 # --- the `flexsat report BAG` subcommand: the same summary as `flexsat sim`, from a bag alone -----
 def add_arguments(p) -> None:
     p.add_argument('bag', help='bag directory of a recorded run (flexsat sil / flexsat record)')
-    p.add_argument('--out', metavar='FILE.png', help='write the paper-style figure (PNG, PDF, SVG)')
+    p.add_argument('--out', metavar='FILE.png', help='write the paper-style figure (PNG, PDF, SVG, ...); an '
+                   'existing file is kept and the next free name (FILE-2.png, ...) is written and printed')
     p.add_argument('--json', action='store_true', help='print one JSON object')
 
 
