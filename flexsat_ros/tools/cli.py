@@ -20,6 +20,7 @@ import numpy as np
 
 from .. import params
 from ..interface import NODES
+from .report import PlotPathError
 
 # `flexsat record` runs the recorder node; the other node commands carry the node's name.
 NODE_COMMANDS = {('record' if name == 'recorder' else name): module for name, module in NODES.items()}
@@ -40,6 +41,7 @@ def _cmd_sim(a) -> int:
     from ..model import NonFiniteError, ValidityError
     from ..model.loop import simulate
 
+    a.plot = report.plot_path(a.plot)
     values = params.resolve(a.params_file, a.assignments)
     check_memory(values)
     try:
@@ -51,7 +53,7 @@ def _cmd_sim(a) -> int:
     m = report.metrics(tr)
     case = params.case_name(a.params_file)
     if a.plot:
-        report.plot(tr, a.plot, title=f'flexsat sim {case}')
+        report.plot(tr, a.plot, title=f'flexsat sim {case}', case=case)
     if a.json:
         print(json.dumps({'case': case, **m, **({'plot': a.plot} if a.plot else {})}))
     else:
@@ -87,7 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser('sim', help='run the offline closed loop and print its summary')
     _add_param_options(p)
     p.add_argument('--json', action='store_true', help='print one JSON object')
-    p.add_argument('--plot', metavar='FILE.png', help='write the paper-style figure')
+    p.add_argument('--plot', metavar='FILE.png', help='write the paper-style figure; an existing file is kept '
+                   'and the next free name (FILE-2.png, ...) is written and printed')
     p.set_defaults(func=_cmd_sim)
 
     p = sub.add_parser('params', help='print the parameter table (Markdown)')
@@ -119,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     try:
         return a.func(a)
-    except (params.ParameterError, UsageError) as exc:
+    except (params.ParameterError, UsageError, PlotPathError) as exc:
         print(f'flexsat {a.command}: error: {exc}', file=sys.stderr)
         return 2
 
