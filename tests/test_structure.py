@@ -22,9 +22,10 @@ import scipy.optimize
 
 from flexsat_ros import params
 from flexsat_ros.model.loop import PlantModel, simulate
+from flexsat_ros.model.config import plant_config, spacecraft_params
 from flexsat_ros.model.spacecraft import Spacecraft, SpacecraftParams, deflection_shape, shape_at_Lb, tip_shape
 
-NOMINAL = SpacecraftParams()
+from nominal import NOMINAL  # noqa: E402
 CANTILEVER_BETA_L = (1.8751, 4.6941, 7.8548)
 
 
@@ -208,7 +209,7 @@ def test_open_loop_response_to_a1_torque_matches_finite_elements(a1_torque):
     neither the admissible functions nor the integrator account for the 5 % between the tip and the
     paper's peak."""
     values, u = a1_torque
-    sp = SpacecraftParams.from_params(values)
+    sp = spacecraft_params(values)
     T = 1.0 / values['rate_hz']
     M, K, evaluate = finite_elements(sp, 16)
     q_fe = zoh_response(M, K, (sp.CI / sp.EI) * K, u, T)
@@ -216,10 +217,10 @@ def test_open_loop_response_to_a1_torque_matches_finite_elements(a1_torque):
 
     sc = Spacecraft(sp)
     q_amm = zoh_response(sc.M0, sc.K, sc.C, u, T)
-    plant = PlantModel(values)
+    plant = PlantModel(plant_config(values))
     p = [plant.X[1:sc.N + 1]]
     for uk in u:
-        plant.step(uk)
+        plant.update(plant.t_ns, uk)
         p.append(plant.X[1:sc.N + 1])
     p = np.array(p)
     at_Lb = deflection_shape(sc.N, sp.Lb - sp.r, sp.Lb)

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..model.spacecraft import SpacecraftParams, shape_at_Lb
+from ..model.config import spacecraft_params
+from ..model.spacecraft import shape_at_Lb
 
 # What the paper reports for its runs (Figs. 2-5, Section 4 text); None where it gives no number.
 # 'max_abs_deflection' is the paper's "maximum tip deflection": it matches our max_abs_deflection_at_Lb
@@ -45,7 +46,7 @@ class Trajectory:
 
 def deflection_at_Lb(modes: np.ndarray, values: dict) -> np.ndarray:
     """delta(l = Lb) on each row of p, for the beam of the run's parameters."""
-    return modes @ shape_at_Lb(SpacecraftParams.from_params(values))
+    return modes @ shape_at_Lb(spacecraft_params(values))
 
 
 def from_loop(r) -> Trajectory:
@@ -238,7 +239,7 @@ def run(a) -> int:
     m = metrics(tr)
     case = rec.case or 'custom'
     if a.out:
-        plot(tr, a.out, title=f'flexsat report {case} ({a.bag})')
+        plot(tr, a.out, title=f'flexsat report {case} ({a.bag})', case=case)
     if a.json:
         print(json.dumps({'case': case, **m, 'bag': a.bag, 'num_modes': rec.num_modes,
                           'rate_hz': values['rate_hz'], 'run_params_found': rec.run_params_found,

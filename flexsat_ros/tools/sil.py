@@ -237,7 +237,7 @@ def run(a) -> int:
     tr, _ = bag_run.load(bag_dir)
     m = report.metrics(tr)
     if a.plot:
-        report.plot(tr, a.plot, title=f'flexsat sil {case} ({values["clock_mode"]})')
+        report.plot(tr, a.plot, title=f'flexsat sil {case} ({values["clock_mode"]})', case=case)
     run_keys = {k: v for k, v in status.items()
                 if k in RUN_KEYS or k.startswith('fault.') or k.startswith('torque_age_')}
     if a.json:
