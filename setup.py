@@ -22,7 +22,7 @@ setup(
     install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'mcap'],
     extras_require={
         'plot': ['matplotlib'],
-        'test': ['pytest', 'matplotlib', 'rosbags', 'mcap-ros2-support'],
+        'test': ['pytest', 'pytest-timeout', 'matplotlib', 'rosbags', 'mcap-ros2-support'],
     },
     zip_safe=True,
     maintainer='flexsat_ros developers',

@@ -4,18 +4,15 @@ each node is interrupted in the middle of the loop. The loop nodes must keep run
 rejected by reason on /diagnostics, and the run must still equal simulate() where the faults cannot
 change it.
 """
-import math
 import signal
 
 import pytest
-from geometry_msgs.msg import Vector3Stamped, WrenchStamped
-from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Header
 
 from flexsat_ros import interface as m
 from flexsat_ros import params
 from flexsat_ros.model.config import period_ns
+from flexsat_ros.tools.hostile import EXTREME_PARAMETERS, Attacker
 from nominal import num_samples
 from rosclient import (COLLECT_QOS, Loop, compare_with_simulate, node_status, ros, topic,  # noqa: F401
                        wait_exit, write_params)
@@ -23,57 +20,21 @@ from rosclient import (COLLECT_QOS, Loop, compare_with_simulate, node_status, ro
 pytestmark = pytest.mark.ros
 
 A1 = params.resolve(params.__file__.replace('flexsat_ros/params.py', 'config/A1.yaml'))
-NAN = math.nan
 
 
 class Rogue:
-    """Answers chosen samples of a running loop with malformed messages on every loop topic."""
+    """Answers chosen samples of a running loop with every malformed variant (tools.hostile)."""
 
     def __init__(self, ros, ns: str, T: int, at: set):
-        from flexsat_ros.nodes.qos import LATCHED_QOS, LOOP_QOS
-        node = ros.node
         self.T, self.at, self.fired = T, at, set()
-        self.meas = node.create_publisher(JointState, topic(m.MEASUREMENT.name, ns), LOOP_QOS)
-        self.ref = node.create_publisher(Vector3Stamped, topic(m.REFERENCE.name, ns), LOOP_QOS)
-        self.torque = node.create_publisher(WrenchStamped, topic(m.TORQUE.name, ns), LOOP_QOS)
-        self.clock = node.create_publisher(Clock, topic(m.CLOCK.name, ns), LOOP_QOS)
-        self.run = node.create_publisher(Header, topic(m.RUN.name, ns), LATCHED_QOS)
-        node.create_subscription(JointState, topic(m.MEASUREMENT.name, ns), self._on_meas, COLLECT_QOS)
-
-    def _stamp(self, msg, t):
-        m.set_stamp(msg.header.stamp, t)
-        return msg
+        self.attacker = Attacker(ros.node, ns)
+        ros.node.create_subscription(JointState, topic(m.MEASUREMENT.name, ns), self._on_meas, COLLECT_QOS)
 
     def _on_meas(self, msg):
-        t = m.to_ns(msg.header.stamp)
-        k = t // self.T
-        if k not in self.at or k in self.fired:
-            return      # our own rogue messages and the plant's resends come back here too
-        self.fired.add(k)
-        bad_meas = [JointState(),                                                  # empty arrays
-                    JointState(name=['pitch']),                                    # no values
-                    JointState(name=['yaw', 'roll'], position=[0.3, 0.1], velocity=[0.0, 0.0]),
-                    JointState(name=['pitch'], position=[NAN], velocity=[0.0]),
-                    JointState(name=['pitch'], position=[0.2], velocity=[math.inf])]
-        for msg_ in bad_meas:
-            self.meas.publish(self._stamp(msg_, t))
-        past = JointState(name=['pitch'], position=[0.5], velocity=[0.5])          # stamped in the past
-        self.meas.publish(self._stamp(past, t - 3 * self.T))
-        for v, frame in (((NAN, 0.0, 0.0), m.ORBIT_FRAME), ((1.0, 0.3, 0.0), 'body'),
-                         ((math.inf, 0.0, 0.0), m.ORBIT_FRAME)):
-            ref = Vector3Stamped()
-            ref.header.frame_id = frame
-            ref.vector.x, ref.vector.y, ref.vector.z = v
-            self.ref.publish(self._stamp(ref, t + self.T))
-        for u, frame in ((NAN, m.BODY_FRAME), (1e308, m.BODY_FRAME), (5.0, 'orbit'), (-math.inf, m.BODY_FRAME)):
-            w = WrenchStamped()
-            w.header.frame_id = frame
-            w.wrench.torque.z = u
-            self.torque.publish(self._stamp(w, t))
-        clock = Clock()
-        m.set_stamp(clock.clock, max(t - 5 * self.T, 0))
-        self.clock.publish(clock)
-        self.run.publish(Header())                                                 # a run start without id
+        k = m.to_ns(msg.header.stamp) // self.T
+        if k in self.at and k not in self.fired:    # our own variants and resends come back here too
+            self.fired.add(k)
+            self.attacker.fire(k * self.T, self.T)
 
 
 def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
@@ -89,13 +50,15 @@ def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
     assert rogue.fired == {10, 40, 70}
     plant = run['status']
     assert plant['healthy'] is True and plant['timeouts'] == 0, plant
-    ctl = node_status(ros, loop.diag, 'controller', ns, until=lambda st: st.get('fault.stale'))
-    ref = node_status(ros, loop.diag, 'reference', ns, until=lambda st: st.get('fault.stale'))
-    # Per reason: 2 without the joint (empty, yaw/roll) + 1 without values, 2 non-finite per firing.
-    assert ctl['fault.joint'] >= 6 and ctl['fault.shape'] >= 3 and ctl['fault.nonfinite'] >= 6 + 6, ctl
-    assert ctl['fault.frame'] >= 3 and ctl['fault.stale'] >= 3 and ctl['fault.run'] >= 1, ctl
+    # Per firing, at the controller: 2 without the joint (empty, yaw/roll), 1 without values, 2 non-finite
+    # measurements and 2 non-finite references, 1 reference in the wrong frame, 1 stale measurement.
+    want_ctl = {'fault.joint': 6, 'fault.shape': 3, 'fault.nonfinite': 12, 'fault.frame': 3, 'fault.stale': 3,
+                'fault.run': 1}
+    ctl = node_status(ros, loop.diag, 'controller', ns,
+                      until=lambda st: all(st.get(k, 0) >= n for k, n in want_ctl.items()))
+    ref = node_status(ros, loop.diag, 'reference', ns,
+                      until=lambda st: st.get('fault.stale', 0) >= 3 and st.get('fault.run', 0) >= 1)
     assert ctl['healthy'] is True, ctl
-    assert ref['fault.stale'] >= 3 and ref['fault.run'] >= 1, ref
     assert loop.controller.running and loop.reference.running
     print(f'\nrogue: controller rejected {sum(v for k, v in ctl.items() if k.startswith("fault."))}, '
           f'reference {sum(v for k, v in ref.items() if k.startswith("fault."))}; plant counted '
@@ -107,11 +70,12 @@ def test_extreme_parameters_are_rejected_live(procs, ros, tmp_path):
     running nodes with the reason, the running value kept."""
     ns = '/extreme'
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', A1), ns)
-    for node, name, value in (('controller', 'gamma', 1e-320), ('controller', 'Gamma', [0.02, 0.0, 0.04]),
-                              ('controller', 'ky_hat_initial', 1e300), ('reference', 'omega_c', 1e308),
-                              ('reference', 'target_pitch', 1e6)):
+    for node, name, value in EXTREME_PARAMETERS:
+        if node == 'plant':
+            continue            # (no plant in this loop; the plant's are checked in test_node_params)
         result = ros.set(f'{ns.strip("/")}/{node}', name, value)
-        assert not result.successful and 'out of range' in result.reason, (name, result.reason)
+        assert not result.successful and ('out of range' in result.reason or 'not finite' in result.reason), \
+            (name, result.reason)
         assert ros.get(f'{ns.strip("/")}/{node}', name) == A1[name]
     assert loop.controller.running and loop.reference.running
 

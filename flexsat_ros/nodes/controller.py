@@ -26,7 +26,7 @@ from ..model import NonFiniteError
 from ..model.adaptive import AdaptiveLaw
 from ..model.config import law_config
 from . import checks, parameters
-from .diagnostics import StatusPublisher, level_of
+from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, level_of
 from .faults import Faults
 from .qos import LATCHED_QOS, LOOP_QOS
 from .spin import run_node
@@ -49,7 +49,7 @@ class ControllerNode(Node):
         self.create_subscription(Vector3Stamped, m.REFERENCE.name, self._on_reference, LOOP_QOS)
         self.create_subscription(Header, m.RUN.name, self._on_run, LATCHED_QOS)
         self.create_service(Trigger, '~/reset_estimates', self._on_reset)
-        self.create_timer(1.0, self.publish_status)
+        self.create_timer(STATUS_PERIOD, self.publish_status, clock=WALL_CLOCK)
 
         self._torque = WrenchStamped()
         self._torque.header.frame_id = m.BODY_FRAME

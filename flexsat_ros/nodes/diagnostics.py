@@ -2,10 +2,13 @@
 from __future__ import annotations
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
 
 from .. import interface as m
 
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
+STATUS_PERIOD = 1.0                  # s of wall time: the status goes on when sim time stands still
+WALL_CLOCK = Clock(clock_type=ClockType.STEADY_TIME)
 
 
 class StatusPublisher:

@@ -38,7 +38,7 @@ from ..model import NonFiniteError, ValidityError
 from ..model.config import num_samples, plant_config
 from ..model.loop import PlantModel, bin_arrivals
 from . import checks, parameters
-from .diagnostics import StatusPublisher, level_of
+from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, level_of
 from .faults import Faults
 from .qos import LATCHED_QOS, LOOP_QOS
 from .spin import run_node
@@ -85,7 +85,7 @@ class PlantNode(Node):
         self._by_peers = False
         self._wall0 = None
         self.ages: list[float] = []
-        self.create_timer(1.0, self.publish_status)
+        self.create_timer(STATUS_PERIOD, self.publish_status, clock=WALL_CLOCK)
         self._start_timer = self.create_timer(0.05, self._try_start)
         self.get_logger().info(
             f'N = {self.N}, {self.values["rate_hz"]:g} Hz, {self.values["duration"]:g} s, {self.mode}; '

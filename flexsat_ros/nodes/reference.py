@@ -25,7 +25,7 @@ from ..model import NonFiniteError
 from ..model.config import generator_config
 from ..model.reference import CommandGenerator
 from . import checks, parameters
-from .diagnostics import StatusPublisher, level_of
+from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, level_of
 from .faults import Faults
 from .qos import LATCHED_QOS, LOOP_QOS
 from .spin import run_node
@@ -42,7 +42,7 @@ class ReferenceNode(Node):
         self.status_pub = StatusPublisher(self, m.status_name('reference', self.get_namespace()))
         self.create_subscription(Clock, m.CLOCK.name, self._on_clock, LOOP_QOS)
         self.create_subscription(Header, m.RUN.name, self._on_run, LATCHED_QOS)
-        self.create_timer(1.0, self.publish_status)
+        self.create_timer(STATUS_PERIOD, self.publish_status, clock=WALL_CLOCK)
         self._msg = Vector3Stamped()
         self._msg.header.frame_id = m.ORBIT_FRAME
         self._last_tick = None
