@@ -43,6 +43,11 @@ TOPIC_TYPES = {t.name: t.type for t in RECORDED_TOPICS}
 ROLES = {'measurement': MEASUREMENT, 'reference': REFERENCE, 'torque': TORQUE, 'truth': TRUTH,
          'controller_state': CONTROLLER_STATE, 'clock': CLOCK}
 
+# The link node's side of the torque path: the controller is remapped to publish here
+# (flexsat/torque:=flexsat/link/torque); the link forwards, impaired, to flexsat/torque.
+LINK_TORQUE = Topic('flexsat/link/torque', 'geometry_msgs/msg/WrenchStamped',
+                    'the controller\'s torque before the link node (same content as flexsat/torque)')
+
 LOOP_QOS_DEPTH = 1000
 DIAGNOSTICS_QOS_DEPTH = 10
 
@@ -61,6 +66,7 @@ NODES = {
     'reference': 'flexsat_ros.nodes.reference',
     'recorder': 'flexsat_ros.nodes.recorder',
     'replay': 'flexsat_ros.nodes.replay',
+    'link': 'flexsat_ros.nodes.link',
 }
 
 # Bag metadata.yaml custom_data keys (string values).

@@ -147,6 +147,9 @@ TABLE: tuple[Param, ...] = (
     _p('disturbance_time_constant', 'plant', 'float', 0.5, 'tau_d', 's',
        'time constant of the filter 1/(tau_d s + 1) shaping d', 0.0, None, low_open=True),
     _p('disturbance_seed', 'plant', 'int', 0, '-', '-', 'seed of the disturbance noise', 0, 2**31 - 1),
+    _p('torque_delay', 'plant', 'float', 0.0, 'tau', 's',
+       'the torque answering sample t_k takes effect at t_k + torque_delay (exact, in sim time; '
+       'realtime adds the measured latency); at most 10 s, the queue holding 10 s of torques', 0.0, 10.0),
     # controller
     _p('lam', 'controller', 'float', 100.0, 'lambda', '1/s', 'output weight: y = psi_dot + lam psi',
        0.0, None, low_open=True, live=True),
@@ -174,6 +177,19 @@ TABLE: tuple[Param, ...] = (
        0.0, None, low_open=True, live=True),
     _p('target_pitch', 'reference', 'float', 1.0, 'psi*', 'rad',
        'target pitch; a change starts a new maneuver from the current reference state', live=True),
+    # link (network emulator between controller and plant; docs/margins.md)
+    _p('link_mode', 'link', 'str', 'lockstep', '-', '-',
+       'lockstep: impair by sample index in sim time (deterministic); realtime: in wall time',
+       choices=('lockstep', 'realtime')),
+    _p('link_delay', 'link', 'float', 0.0, '-', 's', 'added torque delay (lockstep: rounded up to '
+       'whole samples, the torque in force at t_k)', 0.0, 10.0),
+    _p('link_jitter', 'link', 'float', 0.0, '-', 's',
+       'extra delay per message, uniform on [0, link_jitter] (so never negative)', 0.0, 10.0),
+    _p('link_loss', 'link', 'float', 0.0, '-', '-', 'probability that a torque message is dropped',
+       0.0, 1.0),
+    _p('link_duplicate', 'link', 'float', 0.0, '-', '-',
+       'probability that a torque message is sent twice (the copy with its own jitter)', 0.0, 1.0),
+    _p('link_seed', 'link', 'int', 0, '-', '-', 'seed of loss, jitter and duplication', 0, 2**31 - 1),
 )
 
 BY_NAME: dict[str, Param] = {p.name: p for p in TABLE}

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from flexsat_ros import params
+from flexsat_ros import interface, params
 from flexsat_ros.params import BY_NAME, NODES, TABLE, ParameterError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -17,7 +17,7 @@ def test_table_is_consistent():
     assert len(names) == len(set(names))
     assert set(BY_NAME) == set(names)
     for p in TABLE:
-        assert p.node in NODES
+        assert p.node in NODES or p.node in interface.NODES
         assert p.kind in ('float', 'int', 'bool', 'str', 'float[3]')
         assert p.check(p.default) == p.default, p.name
         assert p.description and p.unit and p.symbol

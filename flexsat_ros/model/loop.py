@@ -7,6 +7,7 @@ ROS run reproduces this loop to round-off.
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,17 +30,33 @@ def num_samples(values: dict) -> int:
 
 
 class PlantModel:
-    """The plant as the plant node owns it: spacecraft, integrator, disturbance and state."""
+    """The plant as the plant node owns it: spacecraft, integrator, disturbance and state.
+
+    ``torque_delay`` D = (m + f) T (m whole periods, 0 <= f < 1, on the integer-ns grid): the torque
+    answering t_j takes effect at t_j + D. Period k then holds u_(k-m-1) over [t_k, t_k + f T) and
+    u_(k-m) over [t_k + f T, t_(k+1)), integrated as two exact sub-intervals (torque 0 before the first
+    one takes effect). ``u_in_force`` is the torque acting at the start of the period last stepped.
+    """
 
     def __init__(self, values: dict):
         self.sc = Spacecraft(SpacecraftParams.from_params(values))
         self.T_ns = period_ns(values['rate_hz'])
-        self.integrator = PlantIntegrator(self.sc, self.T_ns * 1e-9, values['disturbance_time_constant'])
+        tau_d = values['disturbance_time_constant']
+        self.integrator = PlantIntegrator(self.sc, self.T_ns * 1e-9, tau_d)
         self.noise = DisturbanceNoise(values['disturbance_seed'], values['disturbance_amplitude'],
-                                      values['disturbance_time_constant'], self.T_ns * 1e-9)
+                                      tau_d, self.T_ns * 1e-9)
         self.disturbance_enabled = values['disturbance_enabled']
         self.X = initial_state(self.sc)
         self.k = 0
+        self.u_in_force = 0.0
+        delay_ns = int(round(values.get('torque_delay', 0.0) * 1e9))
+        self.delay_periods, f_ns = divmod(delay_ns, self.T_ns)
+        self._split = None
+        if f_ns:
+            self._split = tuple(PlantIntegrator(self.sc, h * 1e-9, tau_d) for h in (f_ns, self.T_ns - f_ns))
+        # Commands not yet in force, oldest first; step(u_k) appends u_k and takes out the one acting
+        # at t_k: u_(k-m), or u_(k-m-1) with a fractional part (then u_(k-m) is next, from t_k + f T).
+        self._queue = deque([0.0] * (self.delay_periods + (self._split is not None)))
 
     @property
     def t_ns(self) -> int:
@@ -50,10 +67,25 @@ class PlantModel:
         return float(self.X[0]), float(self.X[self.sc.N + 1])
 
     def step(self, u: float) -> None:
-        """Hold u over [t_k, t_(k+1)) and advance."""
+        """Take u as the answer to t_k and advance to t_(k+1) (held, or delayed by torque_delay)."""
         w = self.noise.next(self.disturbance_enabled)
-        self.X = self.integrator.advance(self.X, u, w)
+        if self.delay_periods == 0 and self._split is None:
+            self.u_in_force = u
+            self.X = self.integrator.advance(self.X, u, w)
+        else:
+            self.X = self._advance_delayed(u, w)
         self.k += 1
+
+    def _advance_delayed(self, u: float, w: float) -> np.ndarray:
+        queue = self._queue
+        queue.append(u)
+        if self._split is None:            # whole periods: u_(k-m) over the whole period
+            self.u_in_force = queue.popleft()
+            return self.integrator.advance(self.X, self.u_in_force, w)
+        first, second = self._split
+        self.u_in_force = queue.popleft()
+        X = first.advance(self.X, self.u_in_force, w)
+        return second.advance(X, queue[0], w)
 
 
 def make_generator(values: dict) -> CommandGenerator:
