@@ -1,0 +1,138 @@
+"""The link node between controller and plant: delay, loss, realtime latency and missing peers.
+
+The controller is remapped to publish on flexsat/link/torque; the link forwards to flexsat/torque.
+A lockstep run with a delay split between the link (whole samples) and the plant's torque_delay (the
+fraction) equals `flexsat sim` with the whole delay; a lossy lockstep run equals the offline loop where
+each sample the link drops (computed offline from the seed) gets the plant's timeout torque.
+"""
+from pathlib import Path
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import WrenchStamped
+from sensor_msgs.msg import JointState
+
+from flexsat_ros import interface as m
+from flexsat_ros import params
+from flexsat_ros.model.loop import PlantModel, make_generator, make_law, num_samples, period_ns, simulate
+from flexsat_ros.model.network import Impairment, LockstepLink
+from rosclient import (node_args, plant_status, rel_dev, ros, truth_arrays, wait_exit,  # noqa: F401
+                       wait_node_ready, write_params)
+
+pytestmark = pytest.mark.ros
+
+CONFIG = Path(__file__).resolve().parents[1] / 'config'
+A1 = params.resolve(str(CONFIG / 'A1.yaml'))
+TO_LINK = ['-r', f'{m.TORQUE.name}:={m.LINK_TORQUE.name}']
+
+
+def fly_through_link(procs, ros, tmp_path, values, link_args=()):
+    """reference, controller (remapped), link and plant; returns (truth X, sent torques, plant status,
+    last link diagnostics)."""
+    pfile = write_params(tmp_path / 'run.yaml', values)
+    truth = ros.subscribe(JointState, m.TRUTH.name)
+    sent = ros.subscribe(WrenchStamped, m.LINK_TORQUE.name)
+    diag = ros.subscribe(DiagnosticArray, m.DIAGNOSTICS.name)
+    meas = ros.subscribe(JointState, m.MEASUREMENT.name)
+    ref = procs.start_node('reference', node_args(pfile))
+    ctl = procs.start_node('controller', [*node_args(pfile), *TO_LINK])
+    link = procs.start_node('link', node_args(pfile, f'link_mode:={values["clock_mode"]}', *link_args))
+    for proc, name in ((ref, 'reference'), (ctl, 'controller'), (link, 'link')):
+        wait_node_ready(ros, proc, name)
+    ros.wait_matched(sent.sub)
+    plant = procs.start_node('plant', node_args(pfile, 'min_subscribers:=2'))
+    K = num_samples(values)
+    assert wait_exit(plant, 40.0) == 0, plant.output()[-3000:]
+    status = plant_status(plant.output())
+    T = period_ns(values['rate_hz'])
+    ros.wait_for(lambda: len(truth.by_stamp()) >= K + 1, 10.0, 'the whole truth stream')
+    by = truth.by_stamp()
+    _, X, _, _ = truth_arrays([by[k * T] for k in range(K + 1)], values['num_modes'])
+    link_status = {}
+
+    def link_diag():
+        for d in reversed(diag.msgs):
+            for s in d.status:
+                if s.name == 'flexsat link':
+                    link_status.update({kv.key: float(kv.value) for kv in s.values})
+                    # Realtime: the samples the controller answered in time, at least half of them.
+                    return link_status['received'] >= (K if values['clock_mode'] == 'lockstep' else K / 2)
+        return False
+    ros.wait_for(link_diag, 5.0, lambda: f'link diagnostics counting every sample (last: {link_status})')
+    return X, sent.by_stamp(), status, link_status, meas
+
+
+def test_lockstep_delay_through_link_equals_sim(procs, ros, tmp_path):
+    """1.3 samples: 1 in the link (by sample index), 0.3 T in the plant's torque_delay."""
+    values = dict(A1, duration=0.5, torque_timeout=20.0)
+    T = period_ns(values['rate_hz'])
+    X, sent, status, link, _ = fly_through_link(
+        procs, ros, tmp_path, dict(values, torque_delay=0.3 * T * 1e-9), [f'link_delay:={T * 1e-9!r}'])
+    ref = simulate(dict(values, torque_delay=1.3 * T * 1e-9))
+    K = num_samples(values)
+    assert status['cycles'] == K and status['timeouts'] == 0, status
+    u_sent = np.array([sent[k * T].wrench.torque.z for k in range(K)])
+    dev = max([rel_dev(u_sent, ref.u)] + [rel_dev(X[:, i], ref.X[:, i]) for i in range(X.shape[1] - 1)])
+    print(f'\nlockstep through the link, delay 1.3 T: max relative deviation from flexsat sim {dev:.2e}')
+    assert dev <= 1e-9
+    assert link['delayed'] == K and link['dropped'] == 0 and link['forwarded'] == K
+    # The delay changes the run (a delay-free run differs far beyond round-off).
+    assert rel_dev(simulate(values).u, ref.u) > 1e-3
+
+
+def offline_lossy(values: dict, link: LockstepLink) -> tuple[np.ndarray, list[int]]:
+    """The loop where the plant applies the held torque for every sample the link does not answer."""
+    plant, gen, law = PlantModel(values), make_generator(values), make_law(values)
+    X, lost, held = [plant.X.copy()], [], 0.0
+    for k in range(num_samples(values)):
+        psi, psi_dot = plant.measurement()
+        u = law.step(plant.t_ns, psi, psi_dot, gen.advance_to(plant.t_ns)).u
+        answer = link.answer(plant.t_ns, u)
+        if answer is None:
+            lost.append(k)
+        held = held if answer is None else answer
+        plant.step(held)
+        X.append(plant.X.copy())
+    return np.array(X), lost
+
+
+def test_lossy_lockstep_is_reproducible_and_timed_out(procs, ros, tmp_path):
+    values = dict(A1, duration=0.5, torque_timeout=0.3, timeout_action='hold',
+                  link_loss=0.1, link_seed=7)
+    want, lost = offline_lossy(values, LockstepLink(Impairment.from_params(values)))
+    assert 2 <= len(lost) <= 15, lost
+    X, _, status, link, _ = fly_through_link(procs, ros, tmp_path, values)
+    assert status['timeouts'] == len(lost) == link['unanswered'] == link['dropped'], (status, link)
+    dev = max(rel_dev(X[:, i], want[:, i]) for i in range(X.shape[1] - 1))
+    print(f'\nlossy lockstep: {len(lost)} samples lost {lost}, timed out and held; deviation {dev:.2e}')
+    assert dev <= 1e-9
+
+
+def test_realtime_link_delay_shows_in_torque_age(procs, ros, tmp_path):
+    values = dict(A1, duration=1.0, clock_mode='realtime')
+    _, _, status, link, _ = fly_through_link(procs, ros, tmp_path, values,
+                                             ['link_delay:=0.003', 'link_jitter:=0.001'])
+    print(f'\nrealtime through a 3 ms + U[0, 1 ms) link: torque age p50 {status["torque_age_p50_us"]} us, '
+          f'p99 {status["torque_age_p99_us"]} us; link {link}')
+    assert status['torque_age_p50_us'] >= 3000.0
+    assert link['delayed'] == link['received'] == link['forwarded'] and link['dropped'] == 0, link
+
+
+def test_link_without_plant_or_controller(procs, ros, tmp_path):
+    pfile = write_params(tmp_path / 'run.yaml', A1)
+    diag = ros.subscribe(DiagnosticArray, m.DIAGNOSTICS.name)
+    link = procs.start_node('link', node_args(pfile))
+    assert link.wait_for_output('no plant on', 15.0), link.output()
+    assert link.wait_for_output('no controller on', 5.0), link.output()
+
+    def counted():
+        for d in diag.msgs:
+            for s in d.status:
+                v = {kv.key: kv.value for kv in s.values}
+                if s.name == 'flexsat link' and float(v['seconds_without_plant']) >= 2:
+                    return s.level == DiagnosticStatus.WARN and float(v['seconds_without_controller']) >= 2
+        return False
+    ros.wait_for(counted, 10.0, 'link diagnostics counting the missing peers')
+    assert link.stop(timeout=5.0) is not None and not link.running
+
