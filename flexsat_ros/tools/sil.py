@@ -9,6 +9,7 @@ Ctrl-C, a node dying, or any error stops every process; the bag stays readable.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import os
@@ -19,8 +20,9 @@ import time
 
 import yaml
 
-from .. import params
-from .processes import ProcessSet, claim_domain_id, ros_env
+from .. import interface, params
+from . import netns
+from .processes import ProcessSet, claim_domain_id, node_command, ros_env
 
 RECORDER_READY = 'recording'
 START_TIMEOUT = 30.0      # s for a node to come up
@@ -113,8 +115,12 @@ class Progress:
 
 
 def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.stderr,
-            log_dir: str | None = None, case: str = '') -> dict:
-    """Fly one run over ROS 2. Returns the plant's final counters plus 'bag', 'domain_id', 'logs'."""
+            log_dir: str | None = None, case: str = '', link: bool = False, hosts=None) -> dict:
+    """Fly one run over ROS 2. Returns the plant's final counters plus 'bag', 'domain_id', 'logs'.
+
+    ``link``: the controller's torque goes through the link node (values' link_* parameters).
+    ``hosts``: a tools.netns.TwoHosts: each node runs in its host's namespace (no progress display,
+    this process cannot see their DDS)."""
     if record and os.path.exists(bag_dir):
         raise SilError(f'bag directory {bag_dir} exists; choose another with --bag')
     bag_parent = os.path.dirname(os.path.abspath(bag_dir))
@@ -127,19 +133,29 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
 
     with claim_domain_id() as lease, ProcessSet(env=ros_env(lease.domain_id), log_dir=log_dir) as procs:
         watch = None
+
+        def start(node, args):
+            if hosts is None:
+                return procs.start_node(node, args)
+            host = hosts.host_of(node)
+            return procs.start(hosts.command(host, node_command(node, args)), name=node,
+                               env=hosts.env(host, procs.env))
         try:
             if record:
-                rec = procs.start_node('recorder', [*node_args, '-p', f'bag:={bag_dir}',
+                rec = start('recorder', [*node_args, '-p', f'bag:={bag_dir}',
                                                     '-p', f'run_params_file:={run_file}',
                                                     '-p', f'run_case:={case}'])
                 if not rec.wait_for_output(RECORDER_READY, START_TIMEOUT):
                     raise SilError(f'recorder did not start: {_tail(rec.output())}')
-            procs.start_node('reference', node_args)
-            procs.start_node('controller', node_args)
-            plant = procs.start_node('plant', [*node_args, '-p', f'min_subscribers:={2 if record else 1}'])
-            watch = Progress(lease.domain_id, progress, values['duration'])
+            start('reference', node_args)
+            if link:
+                start('link', [*node_args, *link_args(values)])
+            start('controller', [*node_args, *(LINK_REMAP if link else [])])
+            plant = start('plant', [*node_args, '-p', f'min_subscribers:={2 if record else 1}'])
+            if hosts is None:
+                watch = Progress(lease.domain_id, progress, values['duration'])
             while plant.running:
-                watch.poll()
+                watch.poll() if watch else time.sleep(0.2)
                 for proc in procs.exited():
                     if proc is not plant:
                         raise SilError(f'{proc.name} exited with status {proc.returncode}: '
@@ -161,6 +177,18 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
         return status
 
 
+LINK_REMAP = ['-r', f'{interface.TORQUE.name}:={interface.LINK_TORQUE.name}']
+
+
+def link_args(values: dict) -> list[str]:
+    """The link node's parameters from the run's values, its mode the plant's clock_mode."""
+    out = ['-p', f'link_mode:={values["clock_mode"]}']
+    for p in params.TABLE:
+        if p.node == 'link' and p.name != 'link_mode':
+            out += ['-p', f'{p.name}:={values[p.name]!r}']
+    return out
+
+
 def _tail(text: str, lines: int = 5) -> str:
     return ' | '.join(text.strip().splitlines()[-lines:]) or '(no output)'
 
@@ -174,6 +202,9 @@ def add_arguments(p) -> None:
     p.add_argument('--bag', help='bag directory to write (default bags/<case>_<timestamp>)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.add_argument('--plot', metavar='FILE.png', help='write the paper-style figure')
+    p.add_argument('--link', action='store_true', help='route the torque through the link node (link_*)')
+    p.add_argument('--two-hosts', action='store_true',
+                   help='plant and controller in two network namespaces joined by a veth pair (root)')
 
 
 def run(a) -> int:
@@ -196,8 +227,10 @@ def run(a) -> int:
         print(f'node logs in {log_dir}', file=stream)
     t0 = time.monotonic()
     try:
-        status = run_sil(values, bag_dir, progress=stream, log_dir=log_dir, case=case)
-    except SilError as exc:
+        with (netns.TwoHosts() if a.two_hosts else contextlib.nullcontext()) as hosts:
+            status = run_sil(values, bag_dir, progress=stream, log_dir=log_dir, case=case, link=a.link,
+                             hosts=hosts)
+    except (SilError, netns.NamespaceError) as exc:
         print(f'flexsat sil: error: {exc}', file=sys.stderr)
         return 2
     except KeyboardInterrupt:
