@@ -46,13 +46,16 @@ TABLE_RATES = (50.0, 100.0, 200.0, 1000.0)
 TABLE_GAINS = (-1e5, -1e4, -1e3)
 
 
-@dataclass(frozen=True)
+@dataclass
 class SampledLoop:
     """The linear plant of one case, discretized once per period T (the delay's split is computed per D)."""
     A: np.ndarray
     B: np.ndarray
     K: np.ndarray             # u = K x: ky_hat H
     T: float
+
+    def __post_init__(self):
+        self.Phi, self.G = self._hold(self.T)
 
     @classmethod
     def from_params(cls, values: dict, ky_hat: float | None = None, rate_hz: float | None = None):
@@ -82,11 +85,10 @@ class SampledLoop:
             _, G_f = self._hold(f * self.T)
             lags[m], lags[m + 1] = G_b, Phi_b @ G_f
         else:
-            lags[m] = self._hold(self.T)[1]
-        Phi = self._hold(self.T)[0]
+            lags[m] = self.G
         n, q = self.A.shape[0], max(lags)
         F = np.zeros((n + q, n + q))
-        F[:n, :n] = Phi
+        F[:n, :n] = self.Phi
         for j, G in lags.items():
             if j == 0:
                 F[:n, :n] += np.outer(G, self.K)
@@ -138,12 +140,25 @@ def simulated_stable(values: dict, delay: float, window: float = SIM_WINDOW,
                      envelope: float = math.inf) -> bool:
     """The stated criterion (module docstring) for one nonlinear run; ``envelope`` bounds |e|."""
     e = _tracking_error(values, delay, window)
-    if e is None or np.max(np.abs(e)) > envelope:
+    return e is not None and judge(e, envelope)
+
+
+def judge(e: np.ndarray, envelope: float = math.inf) -> bool:
+    """The stability criterion on a tracking-error series e_k (offline or recorded over ROS)."""
+    if not np.all(np.isfinite(e)) or np.max(np.abs(e)) > envelope:
         return False
     third = len(e) // 3
     fast = np.diff(e, 2)
     middle, last = _rms(fast[third:2 * third]), _rms(fast[2 * third:])
     return not (last > middle and last > FAST_FLOOR * _rms(e[2 * third:]))
+
+
+def envelope_of(values: dict, window: float = SIM_WINDOW) -> float | None:
+    """GROWTH_FACTOR times the largest |e| of the run without delay; None if that run is unstable."""
+    e0 = _tracking_error(values, 0.0, window)
+    if e0 is None or not judge(e0):
+        return None
+    return GROWTH_FACTOR * float(np.max(np.abs(e0)))
 
 
 def _rms(x: np.ndarray) -> float:
@@ -155,10 +170,9 @@ def simulated_boundary(values: dict, lo: float, hi: float, window: float = SIM_W
     """Bisect the delay between ``lo`` (must be stable) and ``hi`` (moved up WIDEN times at most until
     unstable): the midpoint of the final bracket; 0.0 if the loop is unstable without delay, None if no
     bracket was found."""
-    e0 = _tracking_error(values, 0.0, window)
-    if e0 is None or not simulated_stable(values, 0.0, window):
+    envelope = envelope_of(values, window)
+    if envelope is None:
         return 0.0
-    envelope = GROWTH_FACTOR * float(np.max(np.abs(e0)))
 
     def stable(d):
         return simulated_stable(values, d, window, envelope)

@@ -2,9 +2,10 @@
 
     flexsat sim       offline closed loop (model/loop.py)
     flexsat sil       the node set as processes over ROS 2, recorded (sil.py)
-    flexsat plant | controller | reference | record | replay   one node (nodes/)
+    flexsat plant | controller | reference | record | replay | link   one node (nodes/)
     flexsat regress   controller regression against a bag (regress.py)
     flexsat report    summary and figure from a bag (report.py)
+    flexsat margins   delay margins: predicted, simulated, over ROS (margins.py)
 
 Bad input is one line on stderr naming what is wrong and the accepted range, with exit status 2.
 """
@@ -93,6 +94,7 @@ EXTRA_COMMANDS: list[tuple[str, str, str]] = [
     ('sil', 'flexsat_ros.tools.sil', 'fly a run over ROS 2: node processes, recorded to a bag'),
     ('regress', 'flexsat_ros.tools.regress', 'drive a fresh controller with a recorded run, compare torques'),
     ('report', 'flexsat_ros.tools.report', 'summary and paper-style figure of a recorded run (bag)'),
+    ('margins', 'flexsat_ros.tools.margins', 'torque delay the loop tolerates: predicted, simulated, over ROS'),
 ]
 
 
