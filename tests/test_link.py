@@ -136,3 +136,9 @@ def test_link_without_plant_or_controller(procs, ros, tmp_path):
     ros.wait_for(counted, 10.0, 'link diagnostics counting the missing peers')
     assert link.stop(timeout=5.0) is not None and not link.running
 
+
+
+def test_link_refuses_a_loss_probability_outside_0_1(procs):
+    link = procs.start_node('link', ['--ros-args', '-p', 'link_loss:=1.5'])
+    assert wait_exit(link, 30.0) == 2
+    assert 'link: error: link_loss' in link.output() and 'out of range' in link.output(), link.output()

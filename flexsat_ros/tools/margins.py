@@ -31,11 +31,19 @@ def add_arguments(p) -> None:
                    help='set one parameter (repeatable)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.add_argument('--plot', metavar='FILE.png', help='stability boundary: delay against rate, per gain')
+    p.add_argument('--rates', type=_numbers, default=list(mg.TABLE_RATES), metavar='HZ,..',
+                   help='rate_hz values of the margin table (comma-separated)')
+    p.add_argument('--gains', type=_numbers, default=list(mg.TABLE_GAINS), metavar='KY,..',
+                   help='ky_hat_initial values of the margin table (comma-separated; --gains=-1e5,-1e4)')
     p.add_argument('--no-sim', action='store_true', help='skip the nonlinear bisection')
     p.add_argument('--ros', action='store_true',
                    help='also measure over ROS: lockstep runs through the link, a realtime run')
     p.add_argument('--ros-steps', type=int, default=2, help='bisection steps over ROS (default 2)')
     p.add_argument('--realtime-duration', type=float, default=5.0, help='s of the realtime run')
+
+
+def _numbers(text: str) -> list[float]:
+    return [float(x) for x in text.split(',')]
 
 
 def ros_boundary(values: dict, center: float, steps: int, log) -> tuple[float | None, list]:
@@ -101,7 +109,7 @@ def analyse(values: dict, a, log) -> dict:
            'torque_delay_s': values['torque_delay'], 'critical_delay_s': critical,
            'unstable_without_delay': critical == 0.0,
            'delay_margin_s': None if critical is None else critical - values['torque_delay'],
-           'table': mg.margin_table(values)}
+           'table': mg.margin_table(values, a.rates, a.gains)}
     if critical == 0.0:
         log('the loop is unstable without delay: critical_delay_s = 0')
         return out
@@ -134,8 +142,9 @@ def text(out: dict, case: str) -> str:
                      f'{out.get("p99_percent_of_margin", math.nan):.0f} % of the margin')
     elif 'realtime_error' in out:
         lines.append(f'  realtime run failed: {out["realtime_error"]}')
-    lines.append('  critical delay [ms]   ' + ''.join(f'{r:>9g} Hz' for r in mg.TABLE_RATES))
-    for g in mg.TABLE_GAINS:
+    rates = list(dict.fromkeys(r['rate_hz'] for r in out['table']))
+    lines.append('  critical delay [ms]   ' + ''.join(f'{r:>9g} Hz' for r in rates))
+    for g in dict.fromkeys(r['ky_hat_initial'] for r in out['table']):
         row = [r['critical_delay_s'] for r in out['table'] if r['ky_hat_initial'] == g]
         lines.append(f'  ky_hat(0) = {g:>9g}  ' + ''.join(f'{ms(c)[:-3]:>12}' for c in row))
     return '\n'.join(lines)
@@ -146,7 +155,7 @@ def plot(values: dict, out: dict, path: str, case: str) -> None:
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for g in mg.TABLE_GAINS:
+    for g in dict.fromkeys(r['ky_hat_initial'] for r in out['table']):
         crit = [mg.SampledLoop.from_params(values, ky_hat=g, rate_hz=r).critical_delay() for r in PLOT_RATES]
         ax.plot(PLOT_RATES, [np.nan if c is None else c * 1e3 for c in crit], label=f'predicted, ky_hat(0) = {g:g}')
     r = out['rate_hz']

@@ -1,0 +1,141 @@
+"""torque_delay in the pure plant, the link's lockstep network model, and the delay margins."""
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flexsat_ros import params
+from flexsat_ros.model import margins as mg
+from flexsat_ros.model.loop import PlantModel, period_ns
+from flexsat_ros.model.network import Impairment, LockstepLink
+
+REPO = Path(__file__).resolve().parents[1]
+A1 = params.resolve(str(REPO / 'config' / 'A1.yaml'))
+CLI = [sys.executable, '-m', 'flexsat_ros.tools.cli']
+T = period_ns(A1['rate_hz'])
+U = np.random.default_rng(1).normal(size=100) * 20.0
+
+
+def stepped(values, torques):
+    """States t_0..t_K and the torque in force at each period start."""
+    plant = PlantModel(values)
+    X, applied = [plant.X.copy()], []
+    for u in torques:
+        plant.step(u)
+        X.append(plant.X.copy())
+        applied.append(plant.u_in_force)
+    return np.array(X), np.array(applied)
+
+
+def test_whole_period_delay_is_the_shifted_torque_sequence():
+    X, applied = stepped(dict(A1, torque_delay=2 * T * 1e-9), U)
+    X_shift, _ = stepped(A1, np.r_[0.0, 0.0, U[:-2]])
+    assert np.array_equal(X, X_shift)
+    assert np.array_equal(applied, np.r_[0.0, 0.0, U[:-2]])
+
+
+def test_zero_delay_is_the_held_torque():
+    X, applied = stepped(dict(A1, torque_delay=0.0), U)
+    plant = PlantModel({k: v for k, v in A1.items() if k != 'torque_delay'})
+    for u in U:
+        plant.step(u)
+    assert np.array_equal(X[-1], plant.X) and np.array_equal(applied, U)
+
+
+def test_fractional_delay_switches_inside_the_period():
+    """1.3 periods at 100 Hz against a 1 kHz plant fed the same torque history held per 1 ms."""
+    X, _ = stepped(dict(A1, torque_delay=1.3 * T * 1e-9), U)
+    fine = np.r_[np.zeros(3), np.repeat(np.r_[0.0, U], 10)][:1000]   # u_j acts from 10 j + 13 ms
+    X_fine, _ = stepped(dict(A1, rate_hz=1000.0), fine)
+    dev = np.max(np.abs(X - X_fine[::10]), axis=0) / np.maximum(np.max(np.abs(X_fine), axis=0), 1e-300)
+    assert np.max(dev[:-1]) < 1e-8
+    # Not trivially equal to a whole-sample delay.
+    X1, _ = stepped(dict(A1, torque_delay=T * 1e-9), U)
+    assert np.max(np.abs(X1 - X)) > 1e3 * np.max(np.abs(X - X_fine[::10]))
+
+
+def test_delay_is_continuous_across_a_whole_period():
+    below, _ = stepped(dict(A1, torque_delay=(T - 1) * 1e-9), U)
+    at, _ = stepped(dict(A1, torque_delay=T * 1e-9), U)
+    assert np.max(np.abs(below - at)) < 1e-6 * np.max(np.abs(at))
+
+
+@pytest.mark.parametrize('name, value', [('torque_delay', -1e-3), ('torque_delay', math.nan),
+                                         ('torque_delay', math.inf), ('torque_delay', 11.0),
+                                         ('link_loss', 1.5), ('link_loss', -0.1), ('link_duplicate', 2.0),
+                                         ('link_jitter', -1.0)])
+def test_bad_delay_and_link_values_are_refused(name, value):
+    with pytest.raises(params.ParameterError, match=name):
+        params.check(name, value)
+
+
+def test_cli_refuses_a_negative_delay_in_one_line():
+    run = subprocess.run([*CLI, 'sim', '-p', 'torque_delay:=-0.001'], cwd=REPO, capture_output=True,
+                         text=True, timeout=60)
+    assert run.returncode == 2 and run.stderr.count('\n') == 1 and 'torque_delay' in run.stderr
+
+
+# --- the link's lockstep model ---------------------------------------------------------------------
+def test_lockstep_link_answers_with_the_torque_in_force():
+    link = LockstepLink(Impairment(delay=1.5 * T * 1e-9))
+    answers = [link.answer(k * T, float(k + 1)) for k in range(6)]
+    # u_j arrives at t_j + 1.5 T: in force from t_(j+2); before that nothing arrived (0).
+    assert answers == [0.0, 0.0, 1.0, 2.0, 3.0, 4.0]
+    assert link.counts.delayed == 6 and link.counts.forwarded == 6 and link.counts.unanswered == 0
+
+
+def test_lockstep_link_fates_are_seeded_by_sample():
+    imp = Impairment(jitter=3 * T * 1e-9, loss=0.2, duplicate=0.3, seed=5)
+    a = [imp.fate(k * T) for k in range(200)]
+    assert a == [imp.fate(k * T) for k in reversed(range(200))][::-1]
+    assert a != [Impairment(jitter=3 * T * 1e-9, loss=0.2, duplicate=0.3, seed=6).fate(k * T)
+                 for k in range(200)]
+    link = LockstepLink(imp)
+    answers = [link.answer(k * T, float(k)) for k in range(200)]
+    c = link.counts
+    assert 20 <= c.dropped <= 80 and 30 <= c.duplicated <= 90 and c.stale > 0 and c.unanswered > 0
+    # The answers never go back in time: the newest torque wins.
+    sent = [u for u in answers if u is not None and u > 0]
+    assert sent == sorted(sent)
+
+
+# --- margins ---------------------------------------------------------------------------------------
+def test_predicted_critical_delay_of_A1():
+    loop = mg.SampledLoop.from_params(A1)
+    crit = loop.critical_delay()
+    assert 2.3e-3 < crit < 2.6e-3
+    assert loop.spectral_radius(0.99 * crit) < 1.0 < loop.spectral_radius(1.01 * crit)
+    # One whole sample of delay at 100 Hz is well past it.
+    assert loop.spectral_radius(0.01) > 1.0
+
+
+def test_margin_table_grows_with_rate():
+    rows = mg.margin_table(A1, rates=(50.0, 100.0, 200.0), gains=(-1e5, -1e4))
+    assert len(rows) == 6
+    for g in (-1e5, -1e4):
+        crit = [r['critical_delay_s'] for r in rows if r['ky_hat_initial'] == g]
+        assert crit == sorted(crit) and crit[0] > 0.0
+
+
+def test_simulated_boundary_agrees_with_the_prediction():
+    loop = mg.SampledLoop.from_params(A1)
+    crit = loop.critical_delay()
+    sim = mg.simulated_boundary(A1, *mg.bracket_around(crit, loop.T))
+    print(f'\nA1 100 Hz: predicted {crit * 1e3:.4f} ms, simulated {sim * 1e3:.4f} ms')
+    assert abs(sim - crit) < 0.01 * crit
+
+
+def test_margins_on_a_case_unstable_without_delay():
+    run = subprocess.run([*CLI, 'margins', '--params-file', 'config/A1.yaml', '-p', 'rate_hz:=50.0',
+                          '-p', 'ky_hat_initial:=-2.0e+5', '--rates', '50,100', '--gains=-2e5',
+                          '--json'], cwd=REPO, capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout)
+    assert out['critical_delay_s'] == 0.0 and out['unstable_without_delay'] is True
+    assert 'sim_delay_s' not in out
+    assert [(r['rate_hz'], r['critical_delay_s'] == 0.0) for r in out['table']] == [(50.0, True), (100.0, False)]
