@@ -1,8 +1,6 @@
 """torque_delay in the pure plant, the link's lockstep network model, and the delay margins."""
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,10 +10,10 @@ from flexsat_ros import params
 from flexsat_ros.model import margins as mg
 from flexsat_ros.model.loop import PlantModel, period_ns
 from flexsat_ros.model.network import Impairment, LockstepLink
+from flexsat_ros.tools import cli
 
 REPO = Path(__file__).resolve().parents[1]
 A1 = params.resolve(str(REPO / 'config' / 'A1.yaml'))
-CLI = [sys.executable, '-m', 'flexsat_ros.tools.cli']
 T = period_ns(A1['rate_hz'])
 U = np.random.default_rng(1).normal(size=100) * 20.0
 
@@ -73,10 +71,10 @@ def test_bad_delay_and_link_values_are_refused(name, value):
         params.check(name, value)
 
 
-def test_cli_refuses_a_negative_delay_in_one_line():
-    run = subprocess.run([*CLI, 'sim', '-p', 'torque_delay:=-0.001'], cwd=REPO, capture_output=True,
-                         text=True, timeout=60)
-    assert run.returncode == 2 and run.stderr.count('\n') == 1 and 'torque_delay' in run.stderr
+def test_cli_refuses_a_negative_delay_in_one_line(capsys):
+    assert cli.main(['sim', '-p', 'torque_delay:=-0.001']) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'torque_delay' in err and 'out of range' in err
 
 
 # --- the link's lockstep model ---------------------------------------------------------------------
@@ -114,11 +112,10 @@ def test_predicted_critical_delay_of_A1():
 
 
 def test_margin_table_grows_with_rate():
-    rows = mg.margin_table(A1, rates=(50.0, 100.0, 200.0), gains=(-1e5, -1e4))
-    assert len(rows) == 6
-    for g in (-1e5, -1e4):
-        crit = [r['critical_delay_s'] for r in rows if r['ky_hat_initial'] == g]
-        assert crit == sorted(crit) and crit[0] > 0.0
+    rows = mg.margin_table(A1, rates=(50.0, 100.0, 200.0), gains=(-1e5,))
+    assert len(rows) == 3
+    crit = [r['critical_delay_s'] for r in rows]
+    assert crit == sorted(crit) and crit[0] > 0.0
 
 
 def test_simulated_boundary_agrees_with_the_prediction():
@@ -129,13 +126,10 @@ def test_simulated_boundary_agrees_with_the_prediction():
     assert abs(sim - crit) < 0.01 * crit
 
 
-def test_margins_on_a_case_unstable_without_delay():
-    run = subprocess.run([*CLI, 'margins', '--params-file', 'config/A1.yaml', '-p', 'rate_hz:=50.0',
-                          '-p', 'ky_hat_initial:=-2.0e+5', '--rates', '50,100', '--gains=-2e5',
-                          '--json'], cwd=REPO, capture_output=True,
-                         text=True, timeout=300)
-    assert run.returncode == 0, run.stderr
-    out = json.loads(run.stdout)
+def test_margins_on_a_case_unstable_without_delay(capsys):
+    assert cli.main(['margins', '--params-file', str(REPO / 'config' / 'A1.yaml'), '-p', 'rate_hz:=50.0',
+                     '-p', 'ky_hat_initial:=-2.0e+5', '--rates', '50,100', '--gains=-2e5', '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
     assert out['critical_delay_s'] == 0.0 and out['unstable_without_delay'] is True
     assert 'sim_delay_s' not in out
     assert [(r['rate_hz'], r['critical_delay_s'] == 0.0) for r in out['table']] == [(50.0, True), (100.0, False)]

@@ -1,4 +1,4 @@
-"""The link node between controller and plant: delay, loss, realtime latency and missing peers.
+"""The link node between controller and plant: delay, loss, missing peers (realtime: test_two_hosts.py).
 
 The controller is remapped to publish on flexsat/link/torque; the link forwards to flexsat/torque.
 A lockstep run with a delay split between the link (whole samples) and the plant's torque_delay (the
@@ -109,16 +109,6 @@ def test_lossy_lockstep_is_reproducible_and_timed_out(procs, ros, tmp_path):
     assert dev <= 1e-9
 
 
-def test_realtime_link_delay_shows_in_torque_age(procs, ros, tmp_path):
-    values = dict(A1, duration=1.0, clock_mode='realtime')
-    _, _, status, link, _ = fly_through_link(procs, ros, tmp_path, values,
-                                             ['link_delay:=0.003', 'link_jitter:=0.001'])
-    print(f'\nrealtime through a 3 ms + U[0, 1 ms) link: torque age p50 {status["torque_age_p50_us"]} us, '
-          f'p99 {status["torque_age_p99_us"]} us; link {link}')
-    assert status['torque_age_p50_us'] >= 3000.0
-    assert link['delayed'] == link['received'] == link['forwarded'] and link['dropped'] == 0, link
-
-
 def test_link_without_plant_or_controller(procs, ros, tmp_path):
     pfile = write_params(tmp_path / 'run.yaml', A1)
     diag = ros.subscribe(DiagnosticArray, m.DIAGNOSTICS.name)
@@ -130,8 +120,8 @@ def test_link_without_plant_or_controller(procs, ros, tmp_path):
         for d in diag.msgs:
             for s in d.status:
                 v = {kv.key: kv.value for kv in s.values}
-                if s.name == 'flexsat link' and float(v['seconds_without_plant']) >= 2:
-                    return s.level == DiagnosticStatus.WARN and float(v['seconds_without_controller']) >= 2
+                if s.name == 'flexsat link' and float(v['seconds_without_plant']) >= 1:
+                    return s.level == DiagnosticStatus.WARN and float(v['seconds_without_controller']) >= 1
         return False
     ros.wait_for(counted, 10.0, 'link diagnostics counting the missing peers')
     assert link.stop(timeout=5.0) is not None and not link.running

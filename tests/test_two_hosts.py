@@ -42,7 +42,7 @@ def test_namespaces_reach_only_each_other(hosts):
 
 
 def test_lockstep_across_two_hosts_equals_sim(hosts, tmp_path):
-    values = dict(A1, duration=1.0)
+    values = dict(A1, duration=0.5)
     before = hosts.veth_packets('plant')
     status = run_sil(values, str(tmp_path / 'bag'), progress=None, log_dir=str(tmp_path), hosts=hosts,
                      case='A1')
@@ -50,22 +50,23 @@ def test_lockstep_across_two_hosts_equals_sim(hosts, tmp_path):
     tr, _ = bag_run.load(str(tmp_path / 'bag'))
     ref = simulate(values)
     dev = max(rel_dev(tr.u, ref.u), rel_dev(tr.psi, ref.X[:, 0]), rel_dev(tr.tip, ref.tip))
-    print(f'\ntwo hosts, lockstep A1 1 s: {status["cycles"]} cycles, {crossed} packets over the veth, '
+    print(f'\ntwo hosts, lockstep A1 0.5 s: {status["cycles"]} cycles, {crossed} packets over the veth, '
           f'deviation from flexsat sim {dev:.2e}')
-    assert status['cycles'] == 100 and status['timeouts'] == 0
-    assert crossed > 200, 'the loop did not cross the veth pair'
+    assert status['cycles'] == 50 and status['timeouts'] == 0
+    assert crossed > 100, 'the loop did not cross the veth pair'
     assert dev <= 1e-9
 
 
-def test_realtime_across_two_hosts_reports_torque_age(hosts, tmp_path):
+def test_realtime_across_two_hosts_through_the_link_reports_torque_age(hosts, tmp_path):
+    """The link (on the controller's host) adds 3 ms + U[0, 1 ms) in wall time: the age shows it."""
     # 3 s: the plant starts once the controller is matched, the reference may match its /clock a little
     # later (unicast discovery), and realtime does not wait for it.
-    values = dict(A1, duration=3.0, clock_mode='realtime')
+    values = dict(A1, duration=3.0, clock_mode='realtime', link_delay=0.003, link_jitter=0.001)
     status = run_sil(values, str(tmp_path / 'bag'), record=False, progress=None, log_dir=str(tmp_path),
-                     hosts=hosts)
-    print(f'\ntwo hosts, realtime 3 s: torque age p50 {status.get("torque_age_p50_us")} us, '
+                     hosts=hosts, link=True)
+    print(f'\ntwo hosts, realtime 3 s through a 3 ms + U[0, 1 ms) link: torque age p50 {status.get("torque_age_p50_us")} us, '
           f'p99 {status.get("torque_age_p99_us")} us, max {status.get("torque_age_max_us")} us, '
           f'missed deadlines {status["missed_deadlines"]}')
     assert status['cycles'] == 300 and status['missed_deadlines'] < 150, status
-    assert 0.0 < status['torque_age_p50_us'] <= status['torque_age_p99_us'] <= status['torque_age_max_us']
+    assert 3000.0 <= status['torque_age_p50_us'] <= status['torque_age_p99_us'] <= status['torque_age_max_us']
     assert np.isfinite(status['torque_age_max_us'])

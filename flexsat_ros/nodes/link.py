@@ -39,8 +39,8 @@ class LinkNode(Node):
         self.values = parameters.declare(self, 'link')
         self.impairment = Impairment.from_params(self.values)
         self.mode = self.values['link_mode']
-        self.lockstep = LockstepLink(self.impairment)
-        self.counts = self.lockstep.counts if self.mode == 'lockstep' else Counts()
+        self.lockstep = LockstepLink(self.impairment) if self.mode == 'lockstep' else None
+        self.counts = self.lockstep.counts if self.lockstep else Counts()
         self.missing = {'plant': 0, 'controller': 0}        # seconds seen missing
         self._missing_now: set[str] = set()
         self._last_stamp = -1
@@ -64,7 +64,7 @@ class LinkNode(Node):
         if t <= self._last_stamp:          # a repeat, or an old sample
             return
         self._last_stamp = t
-        if self.mode == 'lockstep':
+        if self.lockstep:
             u = self.lockstep.answer(t, msg.wrench.torque.z)
             if u is not None:
                 msg.wrench.torque.z = u
