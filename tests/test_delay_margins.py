@@ -132,4 +132,16 @@ def test_margins_on_a_case_unstable_without_delay(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out['critical_delay_s'] == 0.0 and out['unstable_without_delay'] is True
     assert 'sim_delay_s' not in out
-    assert [(r['rate_hz'], r['critical_delay_s'] == 0.0) for r in out['table']] == [(50.0, True), (100.0, False)]
+    unstable = [(r['rate_hz'], r['critical_delay_s'] == 0.0) for r in out['table']]
+    assert unstable == [(50.0, True), (100.0, False)]
+
+
+def test_margins_json_of_A1(capsys):
+    assert cli.main(['margins', '--params-file', str(REPO / 'config' / 'A1.yaml'),
+                     '-p', 'torque_delay:=0.001', '--rates', '100', '--gains=-1e5', '--no-sim', '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out['critical_delay_s'] == pytest.approx(mg.SampledLoop.from_params(A1).critical_delay())
+    assert out['delay_margin_s'] == pytest.approx(out['critical_delay_s'] - 0.001)
+    assert out['unstable_without_delay'] is False and 'sim_delay_s' not in out
+    assert out['table'] == [{'rate_hz': 100.0, 'ky_hat_initial': -1e5,
+                             'critical_delay_s': out['critical_delay_s']}]

@@ -64,7 +64,8 @@ def test_realtime_across_two_hosts_through_the_link_reports_torque_age(hosts, tm
     values = dict(A1, duration=3.0, clock_mode='realtime', link_delay=0.003, link_jitter=0.001)
     status = run_sil(values, str(tmp_path / 'bag'), record=False, progress=None, log_dir=str(tmp_path),
                      hosts=hosts, link=True)
-    print(f'\ntwo hosts, realtime 3 s through a 3 ms + U[0, 1 ms) link: torque age p50 {status.get("torque_age_p50_us")} us, '
+    print(f'\ntwo hosts, realtime 3 s through a 3 ms + U[0, 1 ms) link: '
+          f'torque age p50 {status.get("torque_age_p50_us")} us, '
           f'p99 {status.get("torque_age_p99_us")} us, max {status.get("torque_age_max_us")} us, '
           f'missed deadlines {status["missed_deadlines"]}')
     assert status['cycles'] == 300 and status['missed_deadlines'] < 150, status

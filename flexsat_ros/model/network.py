@@ -11,8 +11,9 @@ Lockstep (sim time, the plant waiting for each answer): the copies of the torque
 t_j + delay + jitter * U. The answer to sample t_k is the newest torque among the copies arriving in
 (t_(k-1), t_k], re-stamped t_k: the torque in force at t_k, so a delay counts in whole samples, rounded
 up. Until the first copy arrives the torque in force is 0, and that is the answer. After that, if no copy
-arrives in the window, or only copies older than the last torque answered, the link does not answer t_k and the plant's timeout machinery applies its ``timeout_action`` (hold keeps the torque in
-force, which is what the network would do). The exact sub-sample delay is the plant's torque_delay.
+arrives in the window, or only copies older than the last torque answered, the link does not answer t_k
+and the plant's timeout machinery applies its ``timeout_action`` (hold keeps the torque in force, which
+is what the network would do). The exact sub-sample delay is the plant's torque_delay.
 """
 from __future__ import annotations
 

@@ -8,7 +8,8 @@ link_mode lockstep: by sample index in sim time, deterministic (model/network.py
     to t_k is the torque in force at t_k; a sample nothing arrived for is not answered, and the plant's
     timeout machinery takes over. A repeated torque (the controller answering a resent sample) is ignored.
 link_mode realtime: each copy that survives is published link_delay + jitter later in wall time, unchanged.
-A missing plant or controller is logged when it goes missing and when it comes back, and counted.
+A missing plant or controller is logged when it goes missing and when it comes back, and counted; a sample
+time going back (a restarted plant) starts the link's lockstep state afresh.
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ class LinkNode(Node):
         self.lockstep = LockstepLink(self.impairment) if self.mode == 'lockstep' else None
         self.counts = self.lockstep.counts if self.lockstep else Counts()
         self.missing = {'plant': 0, 'controller': 0}        # seconds seen missing
+        self.restarts = 0
         self._missing_now: set[str] = set()
         self._last_stamp = -1
         self.pub = self.create_publisher(WrenchStamped, m.TORQUE.name, LOOP_QOS)
@@ -61,8 +63,10 @@ class LinkNode(Node):
 
     def _on_torque(self, msg: WrenchStamped):
         t = m.to_ns(msg.header.stamp)
-        if t <= self._last_stamp:          # a repeat, or an old sample
+        if t == self._last_stamp:          # the controller answering a resent sample again
             return
+        if t < self._last_stamp:
+            self._restart(t)
         self._last_stamp = t
         if self.lockstep:
             u = self.lockstep.answer(t, msg.wrench.torque.z)
@@ -77,6 +81,13 @@ class LinkNode(Node):
             for d in delays:
                 heapq.heappush(self._heap, (now + d, next(self._sequence), msg))
             self._cond.notify()
+
+    def _restart(self, t: int):
+        """Sample time went back: a restarted plant, a new run with the link's draws from the start."""
+        self.get_logger().warning(f'sample time went back to {t * 1e-9:.3f} s: new run, link state reset')
+        self.restarts += 1
+        if self.lockstep:
+            self.lockstep = LockstepLink(self.impairment, self.counts)
 
     def _deliver(self):
         """Realtime: publish each copy when it is due."""
@@ -110,7 +121,8 @@ class LinkNode(Node):
         self._publish_diagnostics()
 
     def status(self) -> dict:
-        return {**asdict(self.counts), 'seconds_without_plant': self.missing['plant'],
+        return {**asdict(self.counts), 'restarts': self.restarts,
+                'seconds_without_plant': self.missing['plant'],
                 'seconds_without_controller': self.missing['controller']}
 
     def _publish_diagnostics(self):

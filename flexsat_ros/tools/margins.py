@@ -157,9 +157,11 @@ def plot(values: dict, out: dict, path: str, case: str) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for g in dict.fromkeys(r['ky_hat_initial'] for r in out['table']):
         crit = [mg.SampledLoop.from_params(values, ky_hat=g, rate_hz=r).critical_delay() for r in PLOT_RATES]
-        ax.plot(PLOT_RATES, [np.nan if c is None else c * 1e3 for c in crit], label=f'predicted, ky_hat(0) = {g:g}')
+        ax.plot(PLOT_RATES, [np.nan if c is None else c * 1e3 for c in crit],
+                label=f'predicted, ky_hat(0) = {g:g}')
     r = out['rate_hz']
-    for key, style, name in (('sim_delay_s', 'ko', 'simulated (nonlinear)'), ('ros_delay_s', 'rx', 'over ROS')):
+    points = (('sim_delay_s', 'ko', 'simulated (nonlinear)'), ('ros_delay_s', 'rx', 'over ROS'))
+    for key, style, name in points:
         if out.get(key) is not None:
             ax.plot([r], [out[key] * 1e3], style, markersize=8, label=name)
     if 'torque_age_p99_s' in out:
