@@ -143,8 +143,8 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
         try:
             if record:
                 rec = start('recorder', [*node_args, '-p', f'bag:={bag_dir}',
-                                                    '-p', f'run_params_file:={run_file}',
-                                                    '-p', f'run_case:={case}'])
+                                         '-p', f'run_params_file:={run_file}',
+                                         '-p', f'run_case:={case}'])
                 if not rec.wait_for_output(RECORDER_READY, START_TIMEOUT):
                     raise SilError(f'recorder did not start: {_tail(rec.output())}')
             start('reference', node_args)
@@ -185,7 +185,8 @@ def link_args(values: dict) -> list[str]:
     out = ['-p', f'link_mode:={values["clock_mode"]}']
     for p in params.TABLE:
         if p.node == 'link' and p.name != 'link_mode':
-            out += ['-p', f'{p.name}:={values[p.name]!r}']
+            # YAML 1.1 as the params file: 1e-05 would be a string, yaml writes 1.0e-05
+            out += ['-p', f'{p.name}:={yaml.safe_dump(values[p.name]).splitlines()[0]}']
     return out
 
 
