@@ -1,9 +1,10 @@
 """The link node between controller and plant: delay, loss, missing peers (realtime: test_two_hosts.py).
 
 The controller is remapped to publish on flexsat/link/torque; the link forwards to flexsat/torque.
-A lockstep run with a delay split between the link (whole samples) and the plant's torque_delay (the
-fraction) equals `flexsat sim` with the whole delay; a lossy lockstep run equals the offline loop where
-each sample the link drops (computed offline from the seed) gets the plant's timeout torque.
+A lockstep run with a delay (whole samples in the link, the fraction in the plant's torque_delay) and
+loss equals the offline loop where each sample the link leaves unanswered (computed offline from the
+seed) gets the plant's timeout torque; a delayed run just past the stability boundary equals
+`flexsat sim` with that delay and is judged unstable like it.
 """
 from pathlib import Path
 
@@ -63,24 +64,6 @@ def fly_through_link(procs, ros, tmp_path, values, link_args=()):
     return X, sent.by_stamp(), status, link_status, meas
 
 
-def test_lockstep_delay_through_link_equals_sim(procs, ros, tmp_path):
-    """1.3 samples: 1 in the link (by sample index), 0.3 T in the plant's torque_delay."""
-    values = dict(A1, duration=0.5, torque_timeout=20.0)
-    T = period_ns(values['rate_hz'])
-    X, sent, status, link, _ = fly_through_link(
-        procs, ros, tmp_path, dict(values, torque_delay=0.3 * T * 1e-9), [f'link_delay:={T * 1e-9!r}'])
-    ref = simulate(dict(values, torque_delay=1.3 * T * 1e-9))
-    K = num_samples(values)
-    assert status['cycles'] == K and status['timeouts'] == 0, status
-    u_sent = np.array([sent[k * T].wrench.torque.z for k in range(K)])
-    dev = max([rel_dev(u_sent, ref.u)] + [rel_dev(X[:, i], ref.X[:, i]) for i in range(X.shape[1] - 1)])
-    print(f'\nlockstep through the link, delay 1.3 T: max relative deviation from flexsat sim {dev:.2e}')
-    assert dev <= 1e-9
-    assert link['delayed'] == K and link['dropped'] == 0 and link['forwarded'] == K
-    # The delay changes the run (a delay-free run differs far beyond round-off).
-    assert rel_dev(simulate(values).u, ref.u) > 1e-3
-
-
 def offline_lossy(values: dict, link: LockstepLink) -> tuple[np.ndarray, list[int]]:
     """The loop where the plant applies the held torque for every sample the link does not answer."""
     plant, gen, law = PlantModel(values), make_generator(values), make_law(values)
@@ -97,16 +80,23 @@ def offline_lossy(values: dict, link: LockstepLink) -> tuple[np.ndarray, list[in
     return np.array(X), lost
 
 
-def test_lossy_lockstep_is_reproducible_and_timed_out(procs, ros, tmp_path):
-    values = dict(A1, duration=0.5, torque_timeout=0.3, timeout_action='hold',
-                  link_loss=0.1, link_seed=7)
+def test_delayed_lossy_lockstep_is_reproducible_and_timed_out(procs, ros, tmp_path):
+    """A delay of 1.3 samples (1 in the link by sample index, 0.3 T in the plant's torque_delay) and
+    10 % loss: the run equals the offline loop with the same link model, lost samples timed out and held."""
+    T = period_ns(A1['rate_hz'])
+    values = dict(A1, duration=0.5, torque_timeout=0.3, timeout_action='hold', torque_delay=0.3 * T * 1e-9,
+                  link_delay=T * 1e-9, link_loss=0.1, link_seed=7)
     want, lost = offline_lossy(values, LockstepLink(Impairment.from_params(values)))
     assert 2 <= len(lost) <= 15, lost
-    X, _, status, link, _ = fly_through_link(procs, ros, tmp_path, values)
+    X, sent, status, link, _ = fly_through_link(procs, ros, tmp_path, values)
     assert status['timeouts'] == len(lost) == link['unanswered'] == link['dropped'], (status, link)
+    assert link['delayed'] == link['received'] - link['dropped']
     dev = max(rel_dev(X[:, i], want[:, i]) for i in range(X.shape[1] - 1))
-    print(f'\nlossy lockstep: {len(lost)} samples lost {lost}, timed out and held; deviation {dev:.2e}')
+    print(f'\ndelayed lossy lockstep: {len(lost)} samples unanswered {lost}, timed out and held; '
+          f'deviation from the offline loop {dev:.2e}')
     assert dev <= 1e-9
+    # The delay and the losses change the run (a clean run differs far beyond round-off).
+    assert rel_dev(want[:, 0], simulate(values).X[:, 0]) > 1e-6
 
 
 def test_link_without_plant_or_controller(procs, ros, tmp_path):
@@ -132,3 +122,21 @@ def test_link_refuses_a_loss_probability_outside_0_1(procs):
     link = procs.start_node('link', ['--ros-args', '-p', 'link_loss:=1.5'])
     assert wait_exit(link, 30.0) == 2
     assert 'link: error: link_loss' in link.output() and 'out of range' in link.output(), link.output()
+
+
+@pytest.mark.slow
+def test_ros_run_just_past_the_boundary_is_unstable_as_offline():
+    """flexsat margins --ros, one run: 1.02 x the critical delay (under one period: all of it in the
+    plant's torque_delay) recorded over ROS through the link equals `flexsat sim` with that delay, and
+    is judged unstable like it; 0.98 x is stable."""
+    from flexsat_ros.model import margins as mg
+    from flexsat_ros.tools.margins import ros_tracking_error
+    delay = 1.02 * mg.SampledLoop.from_params(A1).critical_delay()
+    e_ros = ros_tracking_error(A1, delay)
+    e_sim = simulate(dict(A1, torque_delay=delay, duration=mg.SIM_WINDOW)).e
+    dev = rel_dev(e_ros, e_sim[:len(e_ros)])
+    print(f'\nROS lockstep at {delay * 1e3:.4f} ms: {len(e_ros)} samples, deviation from offline {dev:.2e}')
+    assert len(e_ros) >= len(e_sim) - 1 and dev <= 1e-9
+    envelope = mg.envelope_of(A1)
+    assert not mg.judge(e_ros, envelope) and not mg.judge(e_sim, envelope)
+    assert mg.judge(simulate(dict(A1, torque_delay=0.98 * delay / 1.02, duration=mg.SIM_WINDOW)).e, envelope)

@@ -67,8 +67,20 @@ def ros_boundary(values: dict, center: float, steps: int, log) -> tuple[float | 
 
 
 def _ros_stable(values: dict, delay: float, envelope: float) -> bool:
+    from .sil import SilError
+    try:
+        return mg.judge(ros_tracking_error(values, delay), envelope)
+    except SilError as exc:
+        if 'non-finite' in str(exc) or 'diverged' in str(exc):
+            return False
+        raise
+
+
+def ros_tracking_error(values: dict, delay: float) -> np.ndarray:
+    """e_k of a recorded lockstep run over the judged window: whole samples of the delay in the link,
+    the fraction in the plant's torque_delay."""
     from .. import bag_run
-    from .sil import SilError, run_sil
+    from .sil import run_sil
     T = period_ns(values['rate_hz'])
     whole, frac = divmod(int(round(delay * 1e9)), T)
     run = dict(values, duration=mg.SIM_WINDOW, clock_mode='lockstep', torque_delay=frac * 1e-9,
@@ -76,11 +88,7 @@ def _ros_stable(values: dict, delay: float, envelope: float) -> bool:
     tmp = tempfile.mkdtemp(prefix='flexsat_margins_')
     try:
         run_sil(run, f'{tmp}/bag', progress=None, log_dir=tmp, case='margins', link=True)
-        return mg.judge(bag_run.load(f'{tmp}/bag')[0].e, envelope)
-    except SilError as exc:
-        if 'non-finite' in str(exc) or 'diverged' in str(exc):
-            return False
-        raise
+        return bag_run.load(f'{tmp}/bag')[0].e
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
