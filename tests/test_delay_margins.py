@@ -38,10 +38,11 @@ def test_whole_period_delay_is_the_shifted_torque_sequence():
 
 def test_zero_delay_is_the_held_torque():
     X, applied = stepped(dict(A1, torque_delay=0.0), U)
-    plant = PlantModel({k: v for k, v in A1.items() if k != 'torque_delay'})
+    plant = PlantModel(A1)
+    X_held = plant.X
     for u in U:
-        plant.step(u)
-    assert np.array_equal(X[-1], plant.X) and np.array_equal(applied, U)
+        X_held = plant.integrator.advance(X_held, u, 0.0)     # disturbance off: w = 0
+    assert np.array_equal(X[-1], X_held) and np.array_equal(applied, U)
 
 
 def test_fractional_delay_switches_inside_the_period():

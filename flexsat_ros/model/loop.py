@@ -49,7 +49,7 @@ class PlantModel:
         self.X = initial_state(self.sc)
         self.k = 0
         self.u_in_force = 0.0
-        delay_ns = int(round(values.get('torque_delay', 0.0) * 1e9))
+        delay_ns = int(round(values['torque_delay'] * 1e9))
         self.delay_periods, f_ns = divmod(delay_ns, self.T_ns)
         self._split = None
         if f_ns:
