@@ -1,8 +1,8 @@
 """The discrete closed loop the SIL runs, without ROS: this alone is ``flexsat sim``.
 
 At each sample t_k = k T (integer ns): the plant's measured psi, psi_dot and the generator's v(t_k) go to
-the adaptive law, which returns u_k; the plant advances to t_(k+1) with u_k held and the disturbance noise
-w_k held. The plant, reference and controller nodes run exactly these calls in this order, so a lockstep
+the adaptive law, which returns u_k; the plant advances to t_(k+1) with u_k held (from t_k + torque_delay
+when there is a delay) and the disturbance noise w_k held. The plant, reference and controller nodes run exactly these calls in this order, so a lockstep
 ROS run reproduces this loop to round-off.
 """
 from __future__ import annotations
