@@ -19,11 +19,11 @@ from pathlib import Path
 
 import pytest
 
-from flexsat_ros.interface import LOOP_NODES
+from flexsat_ros.interface import LOOP_NODES, NODES
 
 REPO = Path(__file__).resolve().parents[1]
 PKG = 'flexsat_ros'
-EXECUTABLES = ('plant', 'controller', 'reference', 'recorder', 'replay', 'flexsat')
+EXECUTABLES = (*NODES, 'flexsat')
 SOURCES = ('package.xml', 'setup.py', 'setup.cfg', 'pyproject.toml', 'resource', 'flexsat_ros', 'config',
            'launch')
 

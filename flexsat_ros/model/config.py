@@ -21,6 +21,7 @@ class PlantConfig:
     disturbance_enabled: bool
     actuator_torque_limit: float    # [N m], 0: none
     validity_tip_ratio: float       # the model is trusted while |tip deflection| <= this x Lb
+    torque_delay: float             # [s] from a sample to its torque taking effect
 
     @property
     def T_ns(self) -> int:
@@ -75,7 +76,7 @@ def plant_config(values: dict) -> PlantConfig:
     return PlantConfig(spacecraft_params(values), values['rate_hz'], values['disturbance_time_constant'],
                        values['disturbance_amplitude'], values['disturbance_seed'],
                        values['disturbance_enabled'], values['actuator_torque_limit'],
-                       values['validity_tip_ratio'])
+                       values['validity_tip_ratio'], values['torque_delay'])
 
 
 def gains(values: dict) -> Gains:

@@ -1,8 +1,9 @@
 """The discrete closed loop the SIL runs, without ROS: this alone is ``flexsat sim``.
 
 At each sample t_k = k T (integer ns): the plant's measured psi, psi_dot and the generator's v(t_k) go to
-the adaptive law, which returns u_k; the plant advances to t_(k+1) with u_k held and the disturbance noise
-w_k held. The plant, reference and controller nodes make exactly these calls in this order, so a lockstep
+the adaptive law, which returns u_k; the plant advances to t_(k+1) with u_k held (from t_k + torque_delay
+when there is a delay) and the disturbance noise w_k held. The plant, reference and controller nodes make
+exactly these calls in this order, so a lockstep
 ROS run reproduces this loop to round-off.
 
 Plant, law and generator share one shape: ``reset()``, and ``update(t_ns, ...)`` for the sample at t_ns.
@@ -10,6 +11,7 @@ Plant, law and generator share one shape: ``reset()``, and ``update(t_ns, ...)``
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,7 +28,13 @@ class PlantModel:
     """The plant as the plant node owns it: spacecraft, integrator, actuator, disturbance and state.
 
     An update that would make the state non-finite or leave the model's validity raises (NonFiniteError,
-    ValidityError) and leaves the state as it was, so the caller may still apply another torque."""
+    ValidityError) and leaves the state as it was, so the caller may still apply another torque.
+
+    ``torque_delay`` D = (m + f) T (m whole periods, 0 <= f < 1, on the integer-ns grid): the torque
+    answering t_j takes effect at t_j + D. Period k then holds u_(k-m-1) over [t_k, t_k + f T) and
+    u_(k-m) over [t_k + f T, t_(k+1)), integrated as two exact sub-intervals (torque 0 before the first
+    one takes effect). ``u_in_force`` is the torque acting at the start of the period last stepped.
+    """
 
     def __init__(self, cfg: PlantConfig):
         self.cfg = cfg
@@ -38,6 +46,10 @@ class PlantModel:
         self.actuator_torque_limit = cfg.actuator_torque_limit
         self.tip_bound = cfg.validity_tip_ratio * cfg.spacecraft.Lb
         self._binned: dict[int, PlantIntegrator] = {}
+        self.delay_periods, f_ns = divmod(int(round(cfg.torque_delay * 1e9)), self.T_ns)
+        self._split = None
+        if f_ns:
+            self._split = tuple(PlantIntegrator(self.sc, h * 1e-9, cfg.tau_d) for h in (f_ns, self.T_ns - f_ns))
         self.reset()
 
     def reset(self) -> None:
@@ -45,6 +57,10 @@ class PlantModel:
         c = self.cfg
         self.X = initial_state(self.sc)
         self.k = 0
+        self.u_in_force = 0.0
+        # Commands not yet in force, oldest first: update(u_k) appends u_k and takes out the one acting
+        # at t_k, u_(k-m), or u_(k-m-1) with a fractional part (then u_(k-m) is next, from t_k + f T).
+        self._queue = deque([0.0] * (self.delay_periods + (self._split is not None)))
         self.noise = DisturbanceNoise(c.disturbance_seed, c.disturbance_amplitude, c.tau_d, self.T_ns * 1e-9)
 
     @property
@@ -63,9 +79,21 @@ class PlantModel:
         return u, False
 
     def update(self, t_ns: int, u: float) -> float:
-        """Hold u (through the actuator) over [t_ns, t_ns + T), t_ns the current sample; the torque applied."""
-        u_a = self.actuate(u)[0]
-        self._commit(t_ns, self.integrator.advance(self.X, u_a, self._w()))
+        """Take u (through the actuator) as the answer to the current sample t_ns and advance one period,
+        u held from t_ns (+ torque_delay); returns the actuator's torque for u."""
+        u_a, w = self.actuate(u)[0], self._w()
+        if self.delay_periods == 0 and self._split is None:
+            self._commit(t_ns, self.integrator.advance(self.X, u_a, w))
+            self.u_in_force = u_a
+            return u_a
+        queue = [*self._queue, u_a]
+        in_force = queue.pop(0)
+        if self._split is None:            # whole periods: u_(k-m) over the whole period
+            X = self.integrator.advance(self.X, in_force, w)
+        else:
+            X = self._split[1].advance(self._split[0].advance(self.X, in_force, w), queue[0], w)
+        self._commit(t_ns, X)
+        self._queue, self.u_in_force = deque(queue), in_force
         return u_a
 
     def update_binned(self, t_ns: int, u_bins: list[float]) -> None:

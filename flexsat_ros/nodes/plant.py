@@ -5,9 +5,9 @@ Publishes  flexsat/measurement (JointState "pitch": psi, psi_dot)   the controll
            flexsat/run (latched Header: the run id), /clock, /diagnostics (1 Hz and at the end)
 Subscribes flexsat/torque (WrenchStamped, torque.z, stamped with the measurement time it answers)
 
-Start: when ``controller_node`` publishes the torque and subscribes the measurement, ``reference_node``
-subscribes /clock (both in this node's namespace) and ``min_subscribers`` measurement subscribers are
-matched; or at once on ~/start. Each start publishes a new run id on flexsat/run, so the other nodes
+Start: when ``controller_node`` subscribes the measurement and a torque publisher (it, or a link node)
+is there, ``reference_node`` subscribes /clock (both in this node's namespace) and ``min_subscribers``
+measurement subscribers are matched; or at once on ~/start. Each start publishes a new run id on flexsat/run, so the other nodes
 know a new run begins at t = 0.
 clock_mode lockstep: publish the sample at t_k, wait for a valid torque stamped t_k, advance to t_(k+1).
     Invalid torques (malformed, non-finite, wrong frame, or one the model refuses because it would make
@@ -106,11 +106,9 @@ class PlantNode(Node):
         if self.pub_meas.get_subscription_count() < v['min_subscribers']:
             return False
         torque, meas = self.resolve_topic_name(m.TORQUE.name), self.resolve_topic_name(m.MEASUREMENT.name)
-        if v['controller_node']:
-            if not (self._has_endpoint(self.get_publishers_info_by_topic(torque), v['controller_node'])
-                    and self._has_endpoint(self.get_subscriptions_info_by_topic(meas), v['controller_node'])):
-                return False
-        elif self.count_publishers(torque) < 1:
+        # The torque may come from the controller or from a link node in between (nodes/link.py).
+        if self.count_publishers(torque) < 1 or v['controller_node'] and not self._has_endpoint(
+                self.get_subscriptions_info_by_topic(meas), v['controller_node']):
             return False
         return not v['reference_node'] or self._has_endpoint(
             self.get_subscriptions_info_by_topic(self.resolve_topic_name(m.CLOCK.name)), v['reference_node'])
@@ -231,13 +229,13 @@ class PlantNode(Node):
         X, t = self.model.X, self.model.t_ns
         u_a, clamped = self.model.actuate(u)
         self.model.update(t, u)
-        self.u_applied = u_a
+        self.u_applied = u_a            # what hold repeats; the truth shows the torque in force
         if clamped:
             self.counts['clamped'] += 1
             self.faults.report('clamped', f'torque {u:.6g} N m clamped to the actuator limit')
         else:
             self.faults.clear('clamped')
-        self._after_step(t, X, u_a)
+        self._after_step(t, X, self.model.u_in_force)
 
     def _after_step(self, t: int, X: np.ndarray, u: float):
         self.counts['cycles'] += 1

@@ -9,6 +9,7 @@ Ctrl-C, a node dying, or any error stops every process; the bag stays readable.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import os
@@ -19,7 +20,8 @@ import time
 import yaml
 
 from .. import interface, params
-from .processes import ProcessSet, claim_domain_id, ros_env
+from . import netns
+from .processes import ProcessSet, claim_domain_id, node_command, ros_env
 
 RECORDER_READY = 'recording'
 RUN_KEYS = ('cycles', 'real_time_factor', 'wall_time', 'timeouts', 'resends', 'missed_deadlines', 'clamped',
@@ -50,7 +52,7 @@ def node_arguments(run_file: str, *, bag_dir: str | None = None, case: str = '',
     out = {}
     if bag_dir is not None:
         out['recorder'] = [*args, '-p', f'bag:={bag_dir}', '-p', f'run_params_file:={run_file}',
-                           '-p', f'run_case:={case}']
+                           '-p', f"run_case:='{case}'"]
     for node in interface.LOOP_NODES:
         out[node] = list(args)
     out['plant'] += ['-p', f'min_subscribers:={1 + (bag_dir is not None) + watchers}']
@@ -66,7 +68,7 @@ class Progress:
     """Watches /diagnostics in this process (its own rclpy context): keeps each node's last status
     (interface.status_values) and prints one progress line from the plant's."""
 
-    def __init__(self, domain_id: int, stream, duration: float):
+    def __init__(self, domain_id: int | None, stream, duration: float):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.context import Context
@@ -76,7 +78,8 @@ class Progress:
         self.stream = stream
         self.duration = duration
         self.context = Context()
-        os.environ.update(ros_env(domain_id, base={}))
+        if domain_id is not None:          # None: this process's environment is already the run's
+            os.environ.update(ros_env(domain_id, base={}))
         # Ctrl-C stays a KeyboardInterrupt for run_sil to stop the processes, not an rclpy shutdown.
         rclpy.init(context=self.context, args=[], signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node('flexsat_sil', context=self.context,
@@ -141,9 +144,13 @@ class Progress:
 
 
 def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.stderr,
-            log_dir: str | None = None, case: str = '') -> dict:
+            log_dir: str | None = None, case: str = '', link: bool = False, hosts=None) -> dict:
     """Fly one run over ROS 2. Returns the plant's final status (from /diagnostics) plus 'healthy',
-    'reasons', 'bag', 'domain_id', 'logs'."""
+    'reasons', 'bag', 'domain_id', 'logs'.
+
+    ``link``: the controller's torque goes through the link node (values' link_* parameters).
+    ``hosts``: a tools.netns.TwoHosts: each node runs in its host's namespace (no progress display:
+    this process cannot see their DDS, so the health comes from the plant's exit status alone)."""
     if record and os.path.exists(bag_dir):
         raise SilError(f'bag directory {bag_dir} exists; choose another with --bag')
     bag_parent = os.path.dirname(os.path.abspath(bag_dir))
@@ -156,25 +163,42 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
 
     with claim_domain_id() as lease, ProcessSet(env=ros_env(lease.domain_id), log_dir=log_dir) as procs:
         watch = None
+
+        def start(node, args):
+            if hosts is None:
+                return procs.start_node(node, args)
+            host = hosts.host_of('plant' if node == 'watcher' else node)
+            cmd = ([sys.executable, '-m', __name__, '--watch', str(values['duration'])] if node == 'watcher'
+                   else node_command(node, args))
+            return procs.start(hosts.command(host, cmd), name=node, env=hosts.env(host, procs.env))
         try:
             if record:
-                rec = procs.start_node('recorder', node_args['recorder'])
+                rec = start('recorder', node_args['recorder'])
                 if not rec.wait_for_output(RECORDER_READY, START_TIMEOUT):
                     raise SilError(f'recorder did not start: {_tail(rec.output())}')
-            watch = Progress(lease.domain_id, progress, values['duration'])
-            procs.start_node('reference', node_args['reference'])
-            procs.start_node('controller', node_args['controller'])
-            plant = procs.start_node('plant', node_args['plant'])
+            if hosts is None:
+                watch = Progress(lease.domain_id, progress, values['duration'])
+            else:       # this process cannot see the namespaces' DDS: a watcher runs in the plant's
+                watcher = start('watcher', [])
+            start('reference', node_args['reference'])
+            if link:
+                start('link', [*node_args['reference'], *link_args(values)])
+            start('controller', [*node_args['controller'], *(LINK_REMAP if link else [])])
+            plant = start('plant', node_args['plant'])
             while plant.running:
-                watch.poll()
+                watch.poll() if watch else time.sleep(0.2)
                 for proc in procs.exited():
-                    if proc is not plant:
+                    if proc is not plant and proc.name != 'watcher':
                         raise SilError(f'{proc.name} exited with status {proc.returncode}: '
                                        f'{_tail(proc.output())}')
             if plant.returncode not in (0, 1):      # 1: the run ended unhealthy, with its reasons
                 raise SilError(f'plant exited with status {plant.returncode}: {_tail(plant.output())}')
-            status = dict(watch.final())
-            status['reasons'] = watch.reasons()
+            if watch is not None:
+                status = dict(watch.final())
+                status['reasons'] = watch.reasons()
+            else:
+                watcher.wait(10.0)
+                status = json.loads(watcher.output().strip().splitlines()[-1])
             status['healthy'] = not status['reasons']
         finally:
             if watch is not None:
@@ -190,6 +214,19 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
         return status
 
 
+LINK_REMAP = ['-r', f'{interface.TORQUE.name}:={interface.LINK_TORQUE.name}']
+
+
+def link_args(values: dict) -> list[str]:
+    """The link node's parameters from the run's values, its mode the plant's clock_mode."""
+    out = ['-p', f'link_mode:={values["clock_mode"]}']
+    for p in params.TABLE:
+        if p.node == 'link' and p.name != 'link_mode':
+            # YAML 1.1 as the params file: 1e-05 would be a string, yaml writes 1.0e-05
+            out += ['-p', f'{p.name}:={yaml.safe_dump(values[p.name]).splitlines()[0]}']
+    return out
+
+
 def _tail(text: str, lines: int = 5) -> str:
     return ' | '.join(text.strip().splitlines()[-lines:]) or '(no output)'
 
@@ -203,6 +240,9 @@ def add_arguments(p) -> None:
     p.add_argument('--bag', help='bag directory to write (default bags/<case>_<timestamp>)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.add_argument('--plot', metavar='FILE.png', help='write the paper-style figure')
+    p.add_argument('--link', action='store_true', help='route the torque through the link node (link_*)')
+    p.add_argument('--two-hosts', action='store_true',
+                   help='plant and controller in two network namespaces joined by a veth pair (root)')
 
 
 def run(a) -> int:
@@ -226,8 +266,10 @@ def run(a) -> int:
         print(f'node logs in {log_dir}', file=stream)
     t0 = time.monotonic()
     try:
-        status = run_sil(values, bag_dir, progress=stream, log_dir=log_dir, case=case)
-    except SilError as exc:
+        with (netns.TwoHosts() if a.two_hosts else contextlib.nullcontext()) as hosts:
+            status = run_sil(values, bag_dir, progress=stream, log_dir=log_dir, case=case, link=a.link,
+                             hosts=hosts)
+    except (SilError, netns.NamespaceError) as exc:
         print(f'flexsat sil: error: {exc}', file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -255,3 +297,20 @@ def run(a) -> int:
         print(f'flexsat sil: run unhealthy: {"; ".join(status["reasons"])}', file=sys.stderr)
         return 1
     return 0
+
+
+def watch_main(duration: float) -> int:
+    """A run's status watcher as a process of its own (in a namespace of the run's): prints the plant's
+    final status and every node's reasons as one JSON line once the plant is done."""
+    watch = Progress(None, None, duration)
+    try:
+        while not (watch.last.get('done') or watch.last.get('reasons')):
+            watch.poll()
+        print(json.dumps({**watch.final(), 'reasons': watch.reasons()}), flush=True)
+    finally:
+        watch.close()
+    return 0
+
+
+if __name__ == '__main__' and sys.argv[1:2] == ['--watch']:
+    sys.exit(watch_main(float(sys.argv[2])))
