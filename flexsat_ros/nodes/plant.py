@@ -16,7 +16,8 @@ clock_mode lockstep: publish the sample at t_k, wait for a valid torque stamped 
     run started by its peers, at least FIRST_ANSWER_TIMEOUT) the ``timeout_action`` torque is applied.
     CONTROLLER_LOST timeouts in a row mark the run unhealthy.
 clock_mode realtime: a wall timer at rate_hz; each period is integrated at its end with the torques that
-    arrived in it, each in force from the first of ``HOLD_BINS`` sub-intervals after its arrival.
+    arrived in it, each in force from the first of ``HOLD_BINS`` sub-intervals after its arrival plus
+    ``torque_delay`` (one landing beyond the period's end acts in a later period).
 The run ends at ``duration`` (exit 0), or diverged (exit 1, the reason logged and on /diagnostics).
 """
 from __future__ import annotations
@@ -136,7 +137,8 @@ class PlantNode(Node):
         if self.mode == 'lockstep':
             self._start_watchdog()
         else:
-            self._arrivals: list[tuple[float, float]] = []   # (fraction of the period, torque)
+            self._arrivals: list[tuple[float, float]] = []   # (periods after t_k it acts, torque)
+            self._answered = False
             self._tick_wall = time.monotonic()
             self.create_timer(self.model.T_ns * 1e-9, self._tick)
         self._send_sample()
@@ -175,13 +177,15 @@ class PlantNode(Node):
         except checks.Invalid as exc:
             self.faults.report(exc.reason, f'torque rejected: {exc}')
             return
-        if t != self.model.t_ns or (self.mode == 'realtime' and self._arrivals):
+        if t != self.model.t_ns or (self.mode == 'realtime' and self._answered):
             self.faults.report('stale', f'torque for t = {t * 1e-9:.3f} s at sample {self.model.t_ns * 1e-9:.3f} s')
             return
         self.faults.clear('stale')
         if self.mode == 'realtime':
+            self._answered = True
             self.ages.append(time.monotonic() - self._tick_wall)
-            self._arrivals.append((self.ages[-1] / (self.model.T_ns * 1e-9), u))
+            delay = self.ages[-1] + self.values['torque_delay']     # the measured latency adds to it
+            self._arrivals.append((delay / (self.model.T_ns * 1e-9), u))
             return
         try:
             self._advance(u)
@@ -250,20 +254,23 @@ class PlantNode(Node):
         if self.done:
             return
         now = time.monotonic()
-        if not self._arrivals:
+        if not self._answered:
             self.counts['missed_deadlines'] += 1
             self.faults.report('deadline', 'torque missed its deadline: previous torque held')
         else:
             self.faults.clear('deadline')
         X0, t0 = self.model.X, self.model.t_ns
-        u_bins = bin_arrivals(self.u_applied, self._arrivals, HOLD_BINS)
+        # Torques taking effect after this period's end (torque_delay) carry over to the next.
+        due = [(f, u) for f, u in self._arrivals if f < 1.0]
+        later = [(f - 1.0, u) for f, u in self._arrivals if f >= 1.0]
+        u_bins = bin_arrivals(self.u_applied, due, HOLD_BINS)
         try:
             self.model.update_binned(t0, u_bins)
         except (NonFiniteError, ValidityError) as exc:
             self._fail(exc)
             return
         self.u_applied = u_bins[-1]
-        self._arrivals = []
+        self._arrivals, self._answered = later, False
         self._tick_wall = now
         self._after_step(t0, X0, u_bins[0])
 
