@@ -161,57 +161,66 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
         f.write(params_yaml(values))
     node_args = node_arguments(run_file, bag_dir=bag_dir if record else None, case=case, watchers=1)
 
+    args = {**node_args, 'link': [*node_args['reference'], *link_args(values)],
+            'controller': [*node_args['controller'], *(LINK_REMAP if link else [])], 'watcher': []}
+    loop = ('reference', *(('link',) if link else ()), 'controller', 'plant')
     with claim_domain_id() as lease, ProcessSet(env=ros_env(lease.domain_id), log_dir=log_dir) as procs:
-        watch = None
-
-        def start(node, args):
-            if hosts is None:
-                return procs.start_node(node, args)
-            host = hosts.host_of('plant' if node == 'watcher' else node)
-            cmd = ([sys.executable, '-m', __name__, '--watch', str(values['duration'])] if node == 'watcher'
-                   else node_command(node, args))
-            return procs.start(hosts.command(host, cmd), name=node, env=hosts.env(host, procs.env))
+        start = _starter(procs, hosts, values['duration'])
+        rec = watch = None
         try:
             if record:
-                rec = start('recorder', node_args['recorder'])
+                rec = start('recorder', args['recorder'])
                 if not rec.wait_for_output(RECORDER_READY, START_TIMEOUT):
                     raise SilError(f'recorder did not start: {_tail(rec.output())}')
-            if hosts is None:
-                watch = Progress(lease.domain_id, progress, values['duration'])
-            else:       # this process cannot see the namespaces' DDS: a watcher runs in the plant's
-                watcher = start('watcher', [])
-            start('reference', node_args['reference'])
-            if link:
-                start('link', [*node_args['reference'], *link_args(values)])
-            start('controller', [*node_args['controller'], *(LINK_REMAP if link else [])])
-            plant = start('plant', node_args['plant'])
-            while plant.running:
-                watch.poll() if watch else time.sleep(0.2)
-                for proc in procs.exited():
-                    if proc is not plant and proc.name != 'watcher':
-                        raise SilError(f'{proc.name} exited with status {proc.returncode}: '
-                                       f'{_tail(proc.output())}')
-            if plant.returncode not in (0, 1):      # 1: the run ended unhealthy, with its reasons
-                raise SilError(f'plant exited with status {plant.returncode}: {_tail(plant.output())}')
-            if watch is not None:
-                status = dict(watch.final())
-                status['reasons'] = watch.reasons()
-            else:
-                watcher.wait(10.0)
-                status = json.loads(watcher.output().strip().splitlines()[-1])
-            status['healthy'] = not status['reasons']
+            # The watcher is matched before the plant starts (it counts among its measurement
+            # subscribers); across namespaces it runs as a process in the plant's.
+            watch = Progress(lease.domain_id, progress, values['duration']) if hosts is None else \
+                start('watcher', [])
+            for node in loop:
+                plant = start(node, args[node])
+            status = _fly(procs, plant, watch)
         finally:
-            if watch is not None:
+            if isinstance(watch, Progress):
                 watch.close()
             # The loop nodes first, the recorder last: it must see everything, then finalize.
             for proc in procs.processes:
-                if not record or proc is not rec:
+                if proc is not rec:
                     proc.stop()
             procs.stop()
         if record and rec.returncode != 0:
             raise SilError(f'recorder exited with status {rec.returncode}: {_tail(rec.output())}')
         status.update(bag=bag_dir if record else None, domain_id=lease.domain_id, logs=log_dir)
         return status
+
+
+def _starter(procs: ProcessSet, hosts, duration: float):
+    """start(node, args) -> the process, on this host or in its host's namespace."""
+    def start(node: str, args: list[str]):
+        if hosts is None:
+            return procs.start_node(node, args)
+        host = hosts.host_of('plant' if node == 'watcher' else node)
+        cmd = ([sys.executable, '-m', __name__, '--watch', str(duration)] if node == 'watcher'
+               else node_command(node, args))
+        return procs.start(hosts.command(host, cmd), name=node, env=hosts.env(host, procs.env))
+    return start
+
+
+def _fly(procs: ProcessSet, plant, watch) -> dict:
+    """Wait for the plant's end; its final status and every node's reasons, from /diagnostics."""
+    while plant.running:
+        watch.poll() if isinstance(watch, Progress) else time.sleep(0.2)
+        for proc in procs.exited():
+            if proc is not plant and proc is not watch:
+                raise SilError(f'{proc.name} exited with status {proc.returncode}: {_tail(proc.output())}')
+    if plant.returncode not in (0, 1):      # 1: the run ended unhealthy, with its reasons
+        raise SilError(f'plant exited with status {plant.returncode}: {_tail(plant.output())}')
+    if isinstance(watch, Progress):
+        status = dict(watch.final(), reasons=watch.reasons())
+    else:
+        watch.wait(10.0)
+        status = json.loads(watch.output().strip().splitlines()[-1])
+    status['healthy'] = not status['reasons']
+    return status
 
 
 LINK_REMAP = ['-r', f'{interface.TORQUE.name}:={interface.LINK_TORQUE.name}']
