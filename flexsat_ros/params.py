@@ -17,7 +17,9 @@ from typing import Any
 
 import yaml
 
-from .interface import LOOP_NODES as NODES  # the nodes whose parameters the table holds
+from .interface import LOOP_NODES
+
+NODES = LOOP_NODES      # the nodes whose parameters the table holds (and the -p parser resolves)
 
 
 class ParameterError(ValueError):

@@ -86,7 +86,6 @@ def test_reference_killed_and_restarted_mid_run_equals_simulate(procs, ros, tmp_
     equals simulate()."""
     ns = '/refkill'
     values = dict(A1, duration=2.0, torque_timeout=60.0)
-    T = period_ns(values['rate_hz'])
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
     plant = loop.start_plant(values, 'plant')
     ros.wait_for(lambda: len(loop.torque.by_stamp()) >= 60, 30.0, '60 torques')

@@ -251,7 +251,7 @@ def test_realtime_mode(procs, ros, tmp_path):
     whatever the machine's load."""
     values = dict(params.resolve(str(CONFIG / 'A2.yaml')), duration=3.0, clock_mode='realtime',
                   rate_hz=100.0)
-    K, T, ns = num_samples(values), period_ns(values['rate_hz']), '/rt'
+    K, ns = num_samples(values), '/rt'
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
     run = loop.fly(values, 'plant', timeout=40.0, all_torques=False)
     status = run['status']

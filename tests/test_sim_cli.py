@@ -11,7 +11,6 @@ import pytest
 
 from flexsat_ros import params
 from flexsat_ros.tools import report
-from flexsat_ros.model.integrate import NonFiniteError
 from flexsat_ros.model import ValidityError
 from flexsat_ros.model.config import period_ns
 from flexsat_ros.model.loop import simulate
