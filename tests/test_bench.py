@@ -45,3 +45,11 @@ def test_sim_offline():
 def test_recorder_rate():
     fig = run_bench('recorder_rate.py', '--quick', '--no-write')
     assert fig['runs_depth10'][0]['sent'] > 0 and 'max_zero_loss_rate_depth10' in fig
+
+
+def test_chaos():
+    """A short seeded chaos run: every fault survived, nothing mislabelled (the script exits 1 otherwise)."""
+    fig = run_bench('chaos.py', '--quick', '--seed', '3', '--no-write')
+    assert fig['faults_injected'] == len(fig['events']) > 0
+    assert fig['faults_survived'] == fig['faults_injected'] and fig['runs_mislabelled'] == 0
+    assert fig['plant_healthy'] is (not fig['outage'])
