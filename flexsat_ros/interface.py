@@ -67,7 +67,8 @@ NODES = {
 BAG_RUN_PARAMS = 'flexsat_ros/run_params'     # the run's resolved parameters, ROS params YAML
 BAG_CASE = 'flexsat_ros/case'                 # case name (A1, ...) if given
 BAG_RECORDER = 'flexsat_ros/recorder'         # who recorded, when
-BAG_LOST = 'flexsat_ros/lost_messages'        # {topic: count} the middleware reported lost
+BAG_LOSS = 'flexsat_ros/loss'                 # YAML {topic: {published, recorded, lost, publishers}}
+BAG_RUN_STATUS = 'flexsat_ros/run_status'     # YAML {complete, partial, reasons}: the recorder's verdict
 
 
 def truth_names(num_modes: int) -> list[str]:

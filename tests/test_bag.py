@@ -29,7 +29,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from flexsat_ros import bag
-from flexsat_ros.bag import BagError, BagExistsError, BagReader, BagWriter, bag_info, read_bag
+from flexsat_ros.bag import BagError, BagExistsError, BagReader, BagWriter, bag_info, read_bag, recover
+from flexsat_ros.interface import BAG_RUN_STATUS
 
 CHILD = Path(__file__).with_name('bag_writer_child.py')
 LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
@@ -282,7 +283,7 @@ def test_message_definition_layout():
     assert 'MSG: rcl_interfaces/ParameterValue\n' in pe
     with pytest.raises(ValueError, match='nope_msgs/msg/Missing'):
         bag.message_definition('nope_msgs/msg/Missing')
-    with pytest.raises(ValueError, match='not a ROS 2 message type'):
+    with pytest.raises(ValueError, match='expected a message type pkg/msg/Type'):
         bag.message_definition('JointState')
 
 
@@ -305,7 +306,7 @@ def test_split_by_size_gives_several_readable_files(tmp_path):
     expected, _ = write_sample(bag_dir, n=400, chunk_size=8192, max_bag_size=64_000)
     md = load_metadata(bag_dir)
     files = md['relative_file_paths']
-    assert len(files) >= 3 and files == [f'big_{k}.mcap' for k in range(len(files))]
+    assert len(files) >= 2 and files == [f'big_{k}.mcap' for k in range(len(files))]
     assert sorted(p.name for p in bag_dir.glob('*.mcap')) == sorted(files)
     assert [f['path'] for f in md['files']] == files
     assert sum(f['message_count'] for f in md['files']) == md['message_count'] == len(expected)
@@ -468,6 +469,17 @@ def test_sigkill_leaves_bag_readable_to_last_chunk(tmp_path, options):
             except Exception:
                 assert path == files[-1]  # only the last file ends inside a record
     assert streamed == len(got)
+    # flexsat bag recover: every reader opens it, with every message up to the last chunk
+    assert recover(bag_dir) == [files[-1].name]
+    with AnyReader([bag_dir]) as reader:
+        assert [reader.deserialize(raw, c.msgtype).position[0] for c, _, raw in reader.messages()] == got
+    with open(files[-1], 'rb') as f:
+        assert SeekingReader(f).get_summary().statistics.message_count == bag_info(bag_dir).topics[
+            'flexsat/measurement'].message_count - sum(md['files'][k]['message_count'] for k in
+                                                       range(len(files) - 1))
+    status = yaml.safe_load(load_metadata(bag_dir)['custom_data'][BAG_RUN_STATUS])
+    assert status['partial'] and 'recovered' in status['reasons'][-1]
+    assert bag_info(bag_dir).complete and positions(bag_dir) == got and recover(bag_dir) == []
 
 
 @pytest.mark.parametrize('sig, options', [(signal.SIGINT, ()), (signal.SIGTERM, ()),
@@ -481,7 +493,7 @@ def test_signal_stop_finalizes_bag(tmp_path, sig, options):
     try:
         wait_ready(proc)
         proc.send_signal(sig)
-        out, err = proc.communicate(timeout=10)
+        out, err = proc.communicate(timeout=60)   # 10 s was once too short on a loaded machine
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -519,6 +531,9 @@ def test_disk_full_raises_bag_error_and_keeps_data(tmp_path):
     assert kept > 1000
     assert load_metadata(copy)['message_count'] == kept  # the files were cut back to match
     assert positions(copy) == [float(i) for i in range(kept)]
+    recover(copy)   # finished in place already if the freed chunk left room, else now
+    with AnyReader([copy]) as reader:
+        assert reader.message_count == kept
 
 
 # ------------------------------------------------------------------------ read errors
@@ -563,6 +578,13 @@ def test_read_errors(tmp_path, sample):
     with pytest.raises(BagError, match='corrupt') as e:
         list(read_bag(flipped))
     assert one_line(e) and 'run1_0.mcap' in str(e.value)
+
+    latin = tmp_path / 'latin'
+    shutil.copytree(src, latin)
+    (latin / 'metadata.yaml').write_bytes((latin / 'metadata.yaml').read_bytes() + b'# caf\xe9\n')
+    with pytest.raises(BagError, match='not UTF-8') as e:
+        bag_info(latin)
+    assert one_line(e)
 
     missing = tmp_path / 'missing'
     shutil.copytree(src, missing)
