@@ -180,8 +180,9 @@ BY_NAME: dict[str, Param] = {p.name: p for p in TABLE}
 
 
 def defaults(node: str | None = None) -> dict[str, Any]:
-    """Default values, of one node or of all."""
-    return {p.name: _copy(p.default) for p in TABLE if node is None or p.node == node}
+    """Default values, of one node or of all the loop nodes (those `flexsat sim` runs)."""
+    return {p.name: _copy(p.default) for p in TABLE
+            if (p.node in NODES if node is None else p.node == node)}
 
 
 def _copy(v):
@@ -214,25 +215,47 @@ def load_params_file(path: str) -> dict[str, Any]:
     """
     try:
         with open(path) as f:
-            doc = yaml.safe_load(f)
+            text = f.read()
     except OSError as exc:
         raise ParameterError(f'params file {path}: {exc.strerror}') from None
+    except UnicodeDecodeError as exc:
+        raise ParameterError(f'params file {path}: byte {exc.start} is not UTF-8') from None
+    return parse_params_yaml(text, f'params file {path}')
+
+
+def parse_params_yaml(text: str, where: str, *, strict: bool = True) -> dict[str, Any]:
+    """The validated table values of a ROS 2 parameter YAML text; ``where`` starts each error.
+
+    ``strict``: an unknown name or a name under another node is an error; else (a bag recorded by
+    another version) both are ignored. A bad value of a known name is always an error.
+    """
+    try:
+        doc = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
-        where = f' at line {mark.line + 1}' if mark is not None else ''
+        at = f' at line {mark.line + 1}' if mark is not None else ''
         why = getattr(exc, 'problem', None) or ' '.join(str(exc).split())
-        raise ParameterError(f'params file {path}: not YAML{where} ({why})') from None
+        raise ParameterError(f'{where}: not YAML{at} ({why})') from None
     if not isinstance(doc, dict):
-        raise ParameterError(f'params file {path}: expected a mapping of node names')
+        raise ParameterError(f'{where}: expected a mapping of node names')
     out: dict[str, Any] = {}
     for key, body in doc.items():
         node = str(key).lstrip('/')
         if not isinstance(body, dict) or not isinstance(body.get('ros__parameters'), dict):
-            raise ParameterError(f'params file {path}: {key}: expected ros__parameters')
+            if strict:
+                raise ParameterError(f'{where}: {key}: expected ros__parameters')
+            continue
         for name, value in body['ros__parameters'].items():
-            value = check(name, value)
+            if name not in BY_NAME and not strict:
+                continue
+            try:
+                value = check(name, value)
+            except ParameterError as exc:
+                raise ParameterError(f'{where}: {exc}') from None
             if node not in ('**', BY_NAME[name].node):
-                raise ParameterError(f'{name}: belongs to node {BY_NAME[name].node}, found under {key}')
+                if strict:
+                    raise ParameterError(f'{name}: belongs to node {BY_NAME[name].node}, found under {key}')
+                continue
             out[name] = value
     return out
 
@@ -244,6 +267,8 @@ def resolve(params_file: str | None = None, assignments: list[str] = ()) -> dict
         values.update(load_params_file(params_file))
     for text in assignments:
         name, value = parse_assignment(text)
+        if BY_NAME[name].node not in NODES:
+            raise ParameterError(f'{name}: a parameter of the {BY_NAME[name].node} node, not of the loop')
         values[name] = value
     return values
 

@@ -1,106 +1,52 @@
-"""A recorded run, loaded from its bag: the report.Trajectory and the run's parameters.
+"""A recorded run, loaded from its bag: the Trajectory, the run's parameters, and whether to trust it.
 
-The bag alone is enough: the loop topics give the trajectory (truth -> psi, modes, tip on the
-state grid t_0..t_K; reference -> v; torque -> u and controller state -> e, ky_hat, U_hat on the
-control grid t_0..t_(K-1)), and the recorder's ``custom_data`` (see nodes/recorder.py) gives the
-parameters the nodes ran with. Repeated samples (a lockstep plant resending an unanswered sample,
-the reference resending, the controller answering a repeat) are counted once, by stamp: the first
-one recorded. A bag cut short (recorder killed) gives the samples it holds.
+The bag alone is enough: the loop topics give the trajectory (truth -> psi, modes, tip on the state grid
+t_0..t_K; reference -> v; torque -> u and controller state -> e, ky_hat, U_hat on the control grid
+t_0..t_(K-1)), the recorder's custom_data (interface.BAG_*) the parameters the nodes ran with, its loss
+counts and its verdict, and /diagnostics the plant's final status. Repeated samples (a lockstep plant
+resending an unanswered sample, the controller answering a repeat) are counted once, by stamp: the first
+one recorded. A bag cut short (recorder killed) gives the samples it holds, and says it is partial.
 
-    tr, values = load('bags/A1_...')            # what `flexsat sil` / `flexsat report` use
-    run = load_run('bags/A1_...')               # plus case, counts, raw streams, topic names
+    run = load_run('bags/A1_...')     # trajectory, values, case, info, verdict()
 """
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 
-from . import bag as bagmod
-from . import interface as m
-from . import params
-from .tools.report import Trajectory
+from .. import interface as m
+from .. import params
+from ..trajectory import Trajectory
+from .errors import BagError
+from .read import BagInfo, BagReader
 
-RUN_PARAMS_KEY, RUN_CASE_KEY = m.BAG_RUN_PARAMS, m.BAG_CASE
-ROLES = {role: t.name for role, t in m.ROLES.items()}
-TYPES = {role: t.type for role, t in m.ROLES.items()}
+PLANT_STATUS = 'flexsat plant'   # the DiagnosticStatus name of the plant
+EVENTS = {'diagnostics': m.DIAGNOSTICS, 'run': m.RUN, 'parameter_events': m.PARAMETER_EVENTS}
 
 
-class RunDataError(bagmod.BagError):
+class RunDataError(BagError):
     """The bag opens but does not hold a flexsat run (topics missing, wrong types, no samples)."""
 
 
-def bag_metadata(bag_dir) -> dict:
-    """The rosbag2_bagfile_information mapping of metadata.yaml ({} if absent or unreadable)."""
-    path = Path(bag_dir) / 'metadata.yaml'
-    try:
-        doc = yaml.safe_load(path.read_text(encoding='utf-8'))
-        info = doc['rosbag2_bagfile_information']
-        return info if isinstance(info, dict) else {}
-    except (OSError, yaml.YAMLError, KeyError, TypeError):
-        return {}
-
-
-def _mcap_custom_data(bag_dir) -> dict:
-    """custom_data from the rosbag2 metadata record of the first .mcap file (no metadata.yaml)."""
-    from mcap.records import Metadata
-    from mcap.stream_reader import StreamReader
-    for f in sorted(Path(bag_dir).glob('*.mcap')):
-        try:
-            with open(f, 'rb') as fh:
-                for record in StreamReader(fh, skip_magic=False).records:
-                    if isinstance(record, Metadata) and record.name == 'rosbag2':
-                        doc = yaml.safe_load(record.metadata.get('serialized_metadata', ''))
-                        return (doc or {}).get('custom_data') or {}
-        except Exception:  # truncated or foreign file: no custom data from it
-            continue
-    return {}
-
-
-def custom_data(bag_dir) -> dict[str, str]:
-    """The bag's custom_data (metadata.yaml, else the MCAP rosbag2 metadata record)."""
-    data = bag_metadata(bag_dir).get('custom_data')
-    if not data:
-        data = _mcap_custom_data(bag_dir)
-    return {str(k): str(v) for k, v in (data or {}).items()}
-
-
-def parse_run_params(text: str) -> dict[str, Any]:
-    """Values of table parameters in a ROS params YAML text (other names are ignored)."""
-    try:
-        doc = yaml.safe_load(text) or {}
-    except yaml.YAMLError as exc:
-        raise RunDataError(f'run parameters in the bag are not YAML: {exc}') from None
-    out: dict[str, Any] = {}
-    if not isinstance(doc, dict):
-        raise RunDataError('run parameters in the bag are not a ROS params mapping')
-    for body in doc.values():
-        if not isinstance(body, dict) or not isinstance(body.get('ros__parameters'), dict):
-            continue
-        for name, value in body['ros__parameters'].items():
-            if name in params.BY_NAME:
-                try:
-                    out[name] = params.check(name, value)
-                except params.ParameterError as exc:
-                    raise RunDataError(f'run parameters in the bag: {exc}') from None
-    return out
-
-
-def run_parameters(bag_dir) -> tuple[dict[str, Any], bool]:
+def run_parameters(custom: dict[str, str]) -> tuple[dict[str, Any], bool]:
     """(values, found): defaults overlaid by the bag's run parameters; found False if none."""
     values = params.defaults()
-    text = custom_data(bag_dir).get(RUN_PARAMS_KEY)
+    text = custom.get(m.BAG_RUN_PARAMS)
     if not text:
         return values, False
-    values.update(parse_run_params(text))
+    try:
+        values.update(params.parse_params_yaml(text, 'run parameters in the bag', strict=False))
+    except params.ParameterError as exc:
+        raise RunDataError(str(exc)) from None
     return values, True
 
 
 def find_topic(topics, relative: str) -> str | None:
-    """The bag topic for a loop topic name: '/x', 'x', or the one '/ns/x'."""
+    """The bag topic for a topic name: '/x', 'x', or the one '/ns/x'."""
     names = list(topics)
     for candidate in ('/' + relative.lstrip('/'), relative):
         if candidate in names:
@@ -109,46 +55,65 @@ def find_topic(topics, relative: str) -> str | None:
     return tail[0] if len(tail) == 1 else None
 
 
-def loop_topics(info: bagmod.BagInfo, roles=ROLES) -> dict[str, str]:
-    """role -> bag topic name for each loop topic present, its type checked."""
+def _topics(info: BagInfo, wanted: dict[str, m.Topic]) -> dict[str, str]:
+    """role -> bag topic name for each wanted topic present, its type checked."""
     out = {}
-    for role in roles:
-        name = find_topic(info.topics, ROLES[role])
+    for role, topic in wanted.items():
+        name = find_topic(info.topics, topic.name)
         if name is None:
             continue
-        got = info.topics[name].type_name
-        if got != TYPES[role]:
-            raise RunDataError(f'{name} has type {got}, expected {TYPES[role]}')
+        if (got := info.topics[name].type_name) != topic.type:
+            raise RunDataError(f'{name} has type {got}, expected {topic.type}')
         out[role] = name
     return out
 
 
-def _msg_class(role: str):
-    pkg, _, name = TYPES[role].split('/')
-    import importlib
+def _msg_class(type_name: str):
+    pkg, name = m.split_type(type_name)
     return getattr(importlib.import_module(f'{pkg}.msg'), name)
 
 
-def read_streams(bag_dir, roles=tuple(ROLES)) -> tuple[dict[str, dict[int, Any]], bagmod.BagInfo,
-                                                       dict[str, str]]:
-    """Decoded loop messages by role, each {stamp ns: first message with that stamp} in order."""
+@dataclass
+class Streams:
+    """Decoded messages of a bag: loop roles by stamp (first one recorded), events as recorded."""
+    samples: dict[str, dict[int, Any]]          # role -> {stamp ns: message}
+    published: dict[str, dict[int, int]]        # role -> {stamp ns: publish time ns of that message}
+    events: dict[str, list]                     # 'diagnostics' | 'run' | 'parameter_events' -> [(msg, ...)]
+    info: BagInfo
+    topics: dict[str, str]                      # role -> bag topic
+    custom: dict[str, str]
+
+
+def read_streams(bag_dir, roles=tuple(m.ROLES), events=tuple(EVENTS)) -> Streams:
+    """Decode the loop topics of ``roles`` and the event topics of ``events`` from one pass over the bag.
+
+    Events are (message, publish time ns) in log-time order."""
     from rclpy.serialization import deserialize_message
-    with bagmod.BagReader(bag_dir) as reader:
+    with BagReader(bag_dir) as reader:
         info = reader.info()
-        names = loop_topics(info, roles)
-        by_topic = {names[r]: r for r in roles if r in names}
-        classes = {r: _msg_class(r) for r in by_topic.values()}
-        streams: dict[str, dict[int, Any]] = {r: {} for r in by_topic.values()}
+        custom = reader.custom_data
+        wanted = {r: m.ROLES[r] for r in roles} | {e: EVENTS[e] for e in events}
+        names = _topics(info, wanted)
+        by_topic = {name: role for role, name in names.items()}
+        classes = {role: _msg_class(wanted[role].type) for role in names}
+        samples: dict[str, dict[int, Any]] = {r: {} for r in roles if r in names}
+        published: dict[str, dict[int, int]] = {r: {} for r in samples}
+        got_events: dict[str, list] = {e: [] for e in events}
         for msg in reader.messages(list(by_topic)):
             role = by_topic[msg.topic]
             try:
                 decoded = deserialize_message(msg.data, classes[role])
             except Exception as exc:
-                raise RunDataError(f'{msg.topic}: a message does not decode as '
-                                   f'{TYPES[role]}: {exc}') from None
+                raise RunDataError(f'{msg.topic}: a message does not decode as {wanted[role].type}: '
+                                   f'{exc}') from None
+            if role in got_events:
+                got_events[role].append((decoded, msg.publish_time_ns))
+                continue
             stamp = m.to_ns(decoded.clock if role == 'clock' else decoded.header.stamp)
-            streams[role].setdefault(stamp, decoded)
-    return streams, info, names
+            if stamp not in samples[role]:
+                samples[role][stamp] = decoded
+                published[role][stamp] = msg.publish_time_ns
+    return Streams(samples, published, got_events, info, names, custom)
 
 
 @dataclass
@@ -158,25 +123,27 @@ class RecordedRun:
     values: dict                    # resolved parameters: defaults + the bag's run parameters
     run_params_found: bool          # False: values are defaults with N, rate, duration inferred
     case: str | None                # from the bag's custom_data, if the recorder was told
-    info: bagmod.BagInfo
+    info: BagInfo
     topics: dict[str, str]          # role -> bag topic
-    streams: dict = field(repr=False, default_factory=dict)   # role -> {stamp: message}
+    streams: Streams = field(repr=False)
 
     @property
     def num_modes(self) -> int:
         return int(self.trajectory.modes.shape[1])
 
+    def verdict(self) -> dict:
+        """complete, healthy, partial, reasons and per-topic loss (see :func:`verdict`)."""
+        return verdict(self.streams, samples=len(self.trajectory.u), values=self.values,
+                       run_params_found=self.run_params_found)
 
-def load_run(bag_dir) -> RecordedRun:
-    """Read a recorded run. BagError (or its RunDataError) says what is missing or wrong."""
-    bag_dir = str(bag_dir)
-    streams, info, names = read_streams(bag_dir)
+
+def _trajectory(bag_dir: str, s: Streams) -> Trajectory:
     for role in ('truth', 'reference', 'torque', 'controller_state'):
-        if role not in names:
-            raise RunDataError(f'{bag_dir}: no {ROLES[role]} topic in the bag '
-                               f'(has: {", ".join(sorted(info.topics)) or "nothing"})')
-    truth, ref = streams['truth'], streams['reference']
-    torque, state = streams['torque'], streams['controller_state']
+        if role not in s.topics:
+            raise RunDataError(f'{bag_dir}: no {m.ROLES[role].name} topic in the bag '
+                               f'(has: {", ".join(sorted(s.info.topics)) or "nothing"})')
+    truth, ref = s.samples['truth'], s.samples['reference']
+    torque, state = s.samples['torque'], s.samples['controller_state']
     t_x = sorted(set(truth) & set(ref))
     t_u = sorted(set(torque) & set(state))
     if not t_x or not t_u:
@@ -185,26 +152,33 @@ def load_run(bag_dir) -> RecordedRun:
     first = truth[t_x[0]]
     N = len(first.name) - 3
     if N < 1 or list(first.name) != m.truth_names(N):
-        raise RunDataError(f'{names["truth"]}: joint names {list(first.name)} are not '
+        raise RunDataError(f'{s.topics["truth"]}: joint names {list(first.name)} are not '
                            'pitch, p1..pN, tip, disturbance')
     X = np.array([truth[t].position[:N + 2] for t in t_x], dtype=float)
     V = np.array([[ref[t].vector.x, ref[t].vector.y, ref[t].vector.z] for t in t_x], dtype=float)
     u = np.array([torque[t].wrench.torque.z for t in t_u], dtype=float)
     S = np.array([state[t].position[:5] for t in t_u], dtype=float)
-    tr = Trajectory(t=np.array(t_x, dtype=float) * 1e-9, psi=X[:, 0], v=V, tip=X[:, N + 1],
-                    modes=X[:, 1:N + 1], t_u=np.array(t_u, dtype=float) * 1e-9, u=u, e=S[:, 0],
-                    ky_hat=S[:, 1], U_hat=S[:, 2:5])
-    values, found = run_parameters(bag_dir)
+    return Trajectory(t=np.array(t_x, dtype=float) * 1e-9, psi=X[:, 0], v=V, tip=X[:, N + 1],
+                      modes=X[:, 1:N + 1], t_u=np.array(t_u, dtype=float) * 1e-9, u=u, e=S[:, 0],
+                      ky_hat=S[:, 1], U_hat=S[:, 2:5])
+
+
+def load_run(bag_dir) -> RecordedRun:
+    """Read a recorded run. BagError (or its RunDataError) says what is missing or wrong."""
+    bag_dir = str(bag_dir)
+    s = read_streams(bag_dir)
+    tr = _trajectory(bag_dir, s)
+    N = tr.modes.shape[1]
+    values, found = run_parameters(s.custom)
     if not found:   # what the streams tell
         values['num_modes'] = N
-        if len(t_x) > 1:
-            values['rate_hz'] = 1e9 / float(np.median(np.diff(t_x)))
-        values['duration'] = t_x[-1] * 1e-9 or values['duration']
+        if len(tr.t) > 1:
+            values['rate_hz'] = 1.0 / float(np.median(np.diff(tr.t)))
+        values['duration'] = float(tr.t[-1]) or values['duration']
     elif values['num_modes'] != N:
         raise RunDataError(f'{bag_dir}: run parameters say num_modes = {values["num_modes"]}, '
                            f'the truth stream has {N} modes')
-    case = custom_data(bag_dir).get(RUN_CASE_KEY) or None
-    return RecordedRun(bag_dir, tr, values, found, case, info, names, streams)
+    return RecordedRun(bag_dir, tr, values, found, s.custom.get(m.BAG_CASE) or None, s.info, s.topics, s)
 
 
 def load(bag_dir) -> tuple[Trajectory, dict]:
@@ -213,5 +187,68 @@ def load(bag_dir) -> tuple[Trajectory, dict]:
     return run.trajectory, run.values
 
 
-__all__ = ['RecordedRun', 'RunDataError', 'load', 'load_run', 'read_streams', 'run_parameters',
-           'custom_data', 'parse_run_params', 'find_topic', 'loop_topics', 'bag_metadata']
+def plant_status(diagnostics: list) -> dict | None:
+    """The last recorded status of the plant: its key/values plus 'level' and 'message'."""
+    for msg, _ in reversed(diagnostics):
+        for status in msg.status:
+            if status.name == PLANT_STATUS:
+                out: dict[str, Any] = {kv.key: kv.value for kv in status.values}
+                level = status.level
+                out['level'] = level if isinstance(level, int) else int.from_bytes(level, 'little')
+                out['message'] = status.message
+                return out
+    return None
+
+
+def _yaml(custom: dict, key: str) -> dict:
+    try:
+        doc = yaml.safe_load(custom.get(key) or '')
+    except yaml.YAMLError:
+        return {}
+    return doc if isinstance(doc, dict) else {}
+
+
+def verdict(s: Streams, *, samples: int, values: dict, run_params_found: bool) -> dict:
+    """Whether the bag holds the whole run, losslessly, of a plant that ended well.
+
+    partial: a file unfinished, the recorder's own verdict partial, no final plant status saying done,
+    or fewer samples than the run's duration needs. complete: not partial and no topic lost a message.
+    healthy: complete and the plant's final status level OK. ``reasons`` says why not, one line each.
+    """
+    reasons: list[str] = []
+    partial = False
+    if not s.info.complete:
+        partial = True
+        reasons.append('bag unfinished: the recorder did not close it (run `flexsat bag recover`)')
+    recorder = _yaml(s.custom, m.BAG_RUN_STATUS)
+    if recorder.get('partial'):
+        partial = True
+        reasons += [f'recorder: {r}' for r in recorder.get('reasons') or ['partial']]
+    plant = plant_status(s.events['diagnostics'])
+    if plant is None:
+        partial = True
+        reasons.append('no status of the plant recorded on /diagnostics')
+    elif plant.get('done') != 'True':
+        partial = True
+        reasons.append(f'plant did not finish: last status "{plant["message"]}" at sim time '
+                       f'{plant.get("sim_time", "?")} s')
+    if not s.events['run']:
+        reasons.append(f'no run start on {m.RUN.name}')
+    if run_params_found:
+        K = int(round(values['duration'] * values['rate_hz']))
+        if samples < K:
+            partial = True
+            reasons.append(f'{samples} of {K} samples recorded')
+    loss = _yaml(s.custom, m.BAG_LOSS)
+    lossy = {t: v for t, v in loss.items() if isinstance(v, dict) and (v.get('lost') or 0) > 0}
+    reasons += [f'{t}: {v["lost"]} of {v.get("published", "?")} published messages not recorded'
+                for t, v in sorted(lossy.items())]
+    if not loss:
+        reasons.append('no loss counts in the bag: completeness of the topics unknown')
+    complete = not partial and not lossy and bool(loss)
+    level = None if plant is None else plant['level']
+    if plant is not None and level != 0:
+        reasons.append(f'plant final status level {("OK", "WARN", "ERROR", "STALE")[min(level, 3)]}: '
+                       f'{plant["message"]}' + (f' ({plant["reasons"]})' if plant.get('reasons') else ''))
+    return {'complete': complete, 'healthy': complete and level == 0, 'partial': partial,
+            'reasons': reasons, 'loss': loss, 'plant_status': plant}

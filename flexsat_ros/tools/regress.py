@@ -13,8 +13,13 @@ Prints the largest deviation |u - u_recorded| (absolute, and relative to the lar
 |u|) and where it occurs. Exit status: 0 if the relative deviation is within ``--tolerance``
 (default 1e-12; an unchanged controller gives exactly 0; gamma 0.01 -> 0.001 gives ~2e-10 on the
 3 s A1 run, lam 100 -> 99 gives 1e-2), 1 above it, 2 for bad input (missing or corrupt bag, no
-loop topics, bad parameter), 3 if the controller failed to start or stopped answering.
-Run-time parameter changes recorded on /parameter_events are not replayed.
+loop topics, bad parameter), 3 if the controller failed to start or stopped answering, 4 for a partial
+bag.
+Parameter changes of the controller recorded on /parameter_events are applied to the fresh controller
+before the sample the live one first answered with them: the first whose torque it published after the
+change (publish times are the middleware's source times, one clock in one process); in bags whose
+publish times are header stamps (older recorders), the first sample after the change's sim-time stamp. A partial bag (see `flexsat report`) is refused with exit status 4 unless
+``--accept-partial``.
 """
 from __future__ import annotations
 
@@ -30,10 +35,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import yaml
 
-from .. import bag_run, params
 from .. import interface as m
-from ..nodes.qos import LOOP_QOS
+from .. import params
 from ..bag import BagError
+from ..bag import run as bag_run
+from ..nodes.qos import LOOP_QOS
 from .processes import ProcessSet, claim_domain_id, ros_env
 
 RESEND_PERIOD = 0.2       # s (wall) before an unanswered sample is sent again
@@ -44,6 +50,10 @@ DEFAULT_TOLERANCE = 1e-12  # relative to max |u_recorded|: round-off, well below
 
 class RegressError(Exception):
     """The controller could not be driven (did not start, crashed, stopped answering)."""
+
+
+class PartialBagError(BagError):
+    """The bag does not hold the whole run (and --accept-partial was not given)."""
 
 
 def controller_values(bag_values: dict, params_file: str | None = None,
@@ -78,6 +88,8 @@ class RegressResult:
     run_params_found: bool = True
     resends: int = 0
     wall_time: float = 0.0
+    partial: bool = False
+    parameter_changes: int = 0      # recorded changes applied at their samples
 
     @property
     def deviation(self) -> np.ndarray:
@@ -102,27 +114,56 @@ class RegressResult:
 
 
 def _load_inputs(bag_dir: str):
-    streams, info, names = bag_run.read_streams(bag_dir, ('measurement', 'reference', 'torque'))
+    s = bag_run.read_streams(bag_dir, ('measurement', 'reference', 'torque'))
     for role in ('measurement', 'reference', 'torque'):
-        if role not in names:
-            raise bag_run.RunDataError(f'{bag_dir}: no {bag_run.ROLES[role]} topic in the bag '
-                                       f'(has: {", ".join(sorted(info.topics)) or "nothing"})')
-    meas, ref, torque = streams['measurement'], streams['reference'], streams['torque']
+        if role not in s.topics:
+            raise bag_run.RunDataError(f'{bag_dir}: no {m.ROLES[role].name} topic in the bag '
+                                       f'(has: {", ".join(sorted(s.info.topics)) or "nothing"})')
+    meas, ref, torque = s.samples['measurement'], s.samples['reference'], s.samples['torque']
     stamps = sorted(set(meas) & set(ref) & set(torque))
     if not stamps:
         raise bag_run.RunDataError(f'{bag_dir}: no sample with measurement, reference and torque '
                                    f'(measurement {len(meas)}, reference {len(ref)}, '
                                    f'torque {len(torque)})')
-    return stamps, meas, ref, torque
+    return s, stamps
+
+
+def recorded_changes(s, stamps: list[int]) -> dict[int, list]:
+    """sample stamp -> the controller's recorded parameter changes (rcl_interfaces Parameter) to apply
+    before it."""
+    names = {p.name for p in params.TABLE if p.node == 'controller'}
+    pub = s.published['torque']
+    by_source = any(abs(pub[t] - t) > 1_000_000_000 for t in stamps[:1])   # wall clock, not sim time
+    out: dict[int, list] = {}
+    for event, published in s.events['parameter_events']:
+        if event.node.rsplit('/', 1)[-1] != 'controller':
+            continue
+        changed = [p for p in event.changed_parameters if p.name in names]
+        if not changed:
+            continue
+        if by_source:
+            later = [t for t in stamps if pub[t] > published]
+        else:
+            later = [t for t in stamps if t > m.to_ns(event.stamp)]
+        if later:
+            out.setdefault(later[0], []).extend(changed)
+    return out
 
 
 def regress(bag_dir, params_file: str | None = None, assignments=(), *,
-            answer_timeout: float = ANSWER_TIMEOUT, keep_logs: bool = False) -> RegressResult:
+            answer_timeout: float = ANSWER_TIMEOUT, keep_logs: bool = False,
+            accept_partial: bool = False) -> RegressResult:
     """Drive a fresh controller with the recording; see the module docstring."""
     bag_dir = str(bag_dir)
-    stamps, meas, ref, torque = _load_inputs(bag_dir)
-    bag_values, found = bag_run.run_parameters(bag_dir)
+    s, stamps = _load_inputs(bag_dir)
+    meas, ref, torque = s.samples['measurement'], s.samples['reference'], s.samples['torque']
+    bag_values, found = bag_run.run_parameters(s.custom)
+    verdict = bag_run.verdict(s, samples=len(stamps), values=bag_values, run_params_found=found)
+    if verdict['partial'] and not accept_partial:
+        raise PartialBagError(f'{bag_dir} is partial: {"; ".join(verdict["reasons"])} '
+                              '(--accept-partial regresses the samples it holds)')
     values, overrides = controller_values(bag_values, params_file, assignments)
+    changes = {} if overrides else recorded_changes(s, stamps)
     work = tempfile.mkdtemp(prefix='flexsat_regress_')
     pfile = os.path.join(work, 'controller.yaml')
     with open(pfile, 'w') as f:
@@ -134,7 +175,8 @@ def regress(bag_dir, params_file: str | None = None, assignments=(), *,
                 log_dir=work) as procs:
             ctl = procs.start_node('controller', ['--ros-args', '--params-file', pfile])
             try:
-                u, resends, wall = _drive(lease.domain_id, ctl, stamps, meas, ref, answer_timeout)
+                u, resends, wall = _drive(lease.domain_id, ctl, stamps, meas, ref, answer_timeout,
+                                          changes)
             except RegressError as exc:
                 raise RegressError(f'{exc} (logs in {work})') from None
         ok = True
@@ -143,15 +185,17 @@ def regress(bag_dir, params_file: str | None = None, assignments=(), *,
             shutil.rmtree(work, ignore_errors=True)
     u_rec = np.array([torque[t].wrench.torque.z for t in stamps])
     return RegressResult(bag_dir, len(stamps), np.array(stamps), u_rec, np.array(u), values,
-                         overrides, found, resends, wall)
+                         overrides, found, resends, wall, verdict['partial'],
+                         sum(len(c) for c in changes.values()))
 
 
-def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float):
+def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float, changes: dict):
     """Lockstep: publish reference, clock, measurement of t_k; wait for the torque of t_k."""
     import rclpy
     from geometry_msgs.msg import Vector3Stamped, WrenchStamped
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
+    from rcl_interfaces.srv import SetParameters
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
@@ -178,6 +222,7 @@ def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float):
         def on_torque(msg):
             answers.setdefault(m.to_ns(msg.header.stamp), msg.wrench.torque.z)
         sub = node.create_subscription(WrenchStamped, m.TORQUE.name, on_torque, LOOP_QOS)
+        setter = node.create_client(SetParameters, '/controller/set_parameters')
         executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(node)
 
@@ -188,7 +233,7 @@ def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float):
 
         deadline = time.monotonic() + START_TIMEOUT
         while not (pub_meas.get_subscription_count() and pub_ref.get_subscription_count()
-                   and sub.get_publisher_count()):
+                   and sub.get_publisher_count() and (not changes or setter.service_is_ready())):
             alive()
             if time.monotonic() > deadline:
                 raise RegressError(f'controller did not come up within {START_TIMEOUT:g} s: '
@@ -207,6 +252,8 @@ def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float):
             pub_meas.publish(meas[t])
 
         for t in stamps:
+            if t in changes:
+                _set(executor, setter, changes[t], t, answer_timeout)
             send(t)
             first = last = time.monotonic()
             while t not in answers:
@@ -240,6 +287,21 @@ def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float):
                 os.environ[k] = v
 
 
+def _set(executor, client, parameters: list, t: int, timeout: float) -> None:
+    """Set recorded parameter changes on the controller; RegressError unless every one is taken."""
+    from rcl_interfaces.srv import SetParameters
+    future = client.call_async(SetParameters.Request(parameters=parameters))
+    deadline = time.monotonic() + timeout
+    while not future.done():
+        if time.monotonic() > deadline:
+            raise RegressError(f'controller did not answer set_parameters before t = {t * 1e-9:.6f} s')
+        executor.spin_once(timeout_sec=0.05)
+    refused = [f'{p.name}: {r.reason}' for p, r in zip(parameters, future.result().results)
+               if not r.successful]
+    if refused:
+        raise RegressError(f'controller refused the recorded change(s) {"; ".join(refused)}')
+
+
 def _tail(text: str, lines: int = 5) -> str:
     return ' | '.join(text.strip().splitlines()[-lines:]) or '(no output)'
 
@@ -261,6 +323,8 @@ def add_arguments(p) -> None:
     p.add_argument('--timeout', type=float, default=ANSWER_TIMEOUT, metavar='S',
                    help=f'wall time to wait for one torque (default {ANSWER_TIMEOUT:g} s)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.add_argument('--accept-partial', action='store_true',
+                   help='regress a partial bag (interrupted, killed or lossy run) on the samples it holds')
 
 
 def _usage_error(text: str) -> int:
@@ -274,7 +338,11 @@ def run(a) -> int:
     if not a.timeout > 0:
         return _usage_error(f'--timeout: {a.timeout!r} is not > 0')
     try:
-        r = regress(a.bag, a.params_file, a.assignments, answer_timeout=a.timeout)
+        r = regress(a.bag, a.params_file, a.assignments, answer_timeout=a.timeout,
+                    accept_partial=a.accept_partial)
+    except PartialBagError as exc:
+        print(f'flexsat regress: error: {exc}', file=sys.stderr)
+        return 4
     except (BagError, params.ParameterError) as exc:
         return _usage_error(str(exc))
     except RegressError as exc:
@@ -289,11 +357,14 @@ def run(a) -> int:
             't_max_deviation': float(r.stamps[k] * 1e-9), 'u_recorded_at_max': float(r.u_recorded[k]),
             'u_at_max': float(r.u[k]), 'tolerance': a.tolerance, 'passed': passed,
             'overrides': r.overrides, 'run_params_found': r.run_params_found,
-            'resends': r.resends, 'wall_time': r.wall_time}))
+            'resends': r.resends, 'wall_time': r.wall_time, 'partial': r.partial,
+            'parameter_changes': r.parameter_changes}))
         return 0 if passed else 1
     source = 'from the bag' if r.run_params_found else 'defaults (no run parameters in the bag)'
     print(f'flexsat regress: {r.bag}: {r.samples} samples in {r.wall_time:.2f} s, controller '
-          f'parameters {source}' + (f', overridden: {_fmt(r.overrides)}' if r.overrides else ''))
+          f'parameters {source}' + (f', overridden: {_fmt(r.overrides)}' if r.overrides else '')
+          + (f', {r.parameter_changes} recorded change(s) applied' if r.parameter_changes else '')
+          + (' (partial bag, accepted)' if r.partial else ''))
     print(f'  max |u - u_recorded| = {r.max_abs:.3e} N m at t = {r.stamps[k] * 1e-9:.6g} s '
           f'(u = {r.u[k]:.10g}, recorded {r.u_recorded[k]:.10g})')
     print(f'  relative to max |u_recorded| = {r.scale:.6g} N m: {r.max_rel:.3e}')

@@ -1,15 +1,16 @@
 """Summary metrics and the paper-style figure, from a loop result or a recorded run.
 
 Everything here works on ``Trajectory``: plain arrays on the sample grid, filled either by the offline
-loop (``from_loop``) or from a bag (``flexsat_ros.bag_run``), so `flexsat sim`, `flexsat sil` and
+loop (``from_loop``) or from a bag (``flexsat_ros.bag.run``), so `flexsat sim`, `flexsat sil` and
 `flexsat report` print the same numbers the same way.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
+
+from ..trajectory import Trajectory
 
 # What the paper reports for its runs (model.md, Figs. 2-5); None where it gives no number.
 PAPER = {
@@ -18,20 +19,6 @@ PAPER = {
     'A3': {'max_abs_pitch_error_deg': None, 'max_abs_torque': None, 'max_abs_tip_deflection': 1.6},
     'A4': {'max_abs_pitch_error_deg': None, 'max_abs_torque': None, 'max_abs_tip_deflection': 1.54},
 }
-
-
-@dataclass
-class Trajectory:
-    t: np.ndarray         # sample times [s] of the plant state, K + 1
-    psi: np.ndarray       # pitch [rad], K + 1
-    v: np.ndarray         # reference (v1, v2, v3), K + 1 rows
-    tip: np.ndarray       # tip deflection [m], K + 1
-    modes: np.ndarray     # p_i [m], K + 1 rows
-    t_u: np.ndarray       # sample times of the controls [s], K
-    u: np.ndarray         # torque [N m], K
-    e: np.ndarray         # tracking error [rad/s], K
-    ky_hat: np.ndarray    # K
-    U_hat: np.ndarray     # K x 3
 
 
 def from_loop(r) -> Trajectory:
@@ -129,31 +116,35 @@ def add_arguments(p) -> None:
 
 def run(a) -> int:
     import json
-
     import sys
 
-    from .. import bag_run
     from ..bag import BagError
+    from ..bag.run import load_run
 
     try:
-        rec = bag_run.load_run(a.bag)
+        rec = load_run(a.bag)
     except BagError as exc:   # missing, corrupt, not a flexsat run: one line, status 2
         print(f'flexsat report: error: {exc}', file=sys.stderr)
         return 2
     tr, values = rec.trajectory, rec.values
     m = metrics(tr)
     case = rec.case or 'custom'
+    v = rec.verdict()
     if a.out:
         plot(tr, a.out, title=f'flexsat report {case} ({a.bag})')
     if a.json:
         print(json.dumps({'case': case, **m, 'bag': a.bag, 'num_modes': rec.num_modes,
                           'rate_hz': values['rate_hz'], 'run_params_found': rec.run_params_found,
-                          'complete': rec.info.complete, **({'plot': a.out} if a.out else {})}))
+                          'finalized': rec.info.complete, **{k: v[k] for k in (
+                              'complete', 'healthy', 'partial', 'reasons', 'loss')},
+                          **({'plot': a.out} if a.out else {})}))
         return 0
+    state = 'complete' if v['complete'] else ('partial' if v['partial'] else 'incomplete')
     print(f'flexsat report: {a.bag}: case {case}, N = {rec.num_modes}, {values["rate_hz"]:g} Hz, '
-          f'{m["final_time"]:g} s' + ('' if rec.run_params_found else
-                                      ' (no run parameters in the bag: defaults assumed)')
-          + ('' if rec.info.complete else ' (bag incomplete: recorder did not finish)'))
+          f'{m["final_time"]:g} s, {state}{", healthy" if v["healthy"] else ""}'
+          + ('' if rec.run_params_found else ' (no run parameters in the bag: defaults assumed)'))
+    for reason in v['reasons']:
+        print(f'  {reason}')
     print(summary_text(m, case))
     if a.out:
         print(f'figure: {a.out}')

@@ -177,7 +177,7 @@ def add_arguments(p) -> None:
 
 
 def run(a) -> int:
-    from .. import bag_run
+    from ..bag import run as bag_run
     from . import report
     assignments = list(a.assignments) + ([f'clock_mode:={a.mode}'] if a.mode else [])
     values = params.resolve(a.params_file, assignments)

@@ -1,0 +1,20 @@
+"""A run as plain arrays on its sample grid: what the offline loop and a recorded bag both give."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Trajectory:
+    t: np.ndarray         # sample times [s] of the plant state, K + 1
+    psi: np.ndarray       # pitch [rad], K + 1
+    v: np.ndarray         # reference (v1, v2, v3), K + 1 rows
+    tip: np.ndarray       # tip deflection [m], K + 1
+    modes: np.ndarray     # p_i [m], K + 1 rows
+    t_u: np.ndarray       # sample times of the controls [s], K
+    u: np.ndarray         # torque [N m], K
+    e: np.ndarray         # tracking error [rad/s], K
+    ky_hat: np.ndarray    # K
+    U_hat: np.ndarray     # K x 3
