@@ -12,10 +12,11 @@ tests/test_regress_report.py; it is flown once per session.
 from __future__ import annotations
 
 import collections
-import os
+import json
 import re
 import signal
 import subprocess
+import shutil
 import sys
 import time
 import warnings
@@ -25,10 +26,12 @@ from pathlib import Path
 import pytest
 import yaml
 
-from flexsat_ros import bag_run, params
+from flexsat_ros import interface, params
+from flexsat_ros.bag import BagReader, bag_info, read_bag
+from flexsat_ros.bag import metadata as bag_metadata
+from flexsat_ros.bag import run as bag_run
+from flexsat_ros.nodes.raw import leading_stamp_ns
 from flexsat_ros.tools import sil
-from flexsat_ros.bag import bag_info, read_bag
-from flexsat_ros.nodes import recorder
 from flexsat_ros.tools.processes import ProcessSet, ros_env
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -37,7 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 A1 = str(REPO / 'config' / 'A1.yaml')
 LOOP = ('/flexsat/measurement', '/flexsat/reference', '/flexsat/torque', '/flexsat/truth',
         '/flexsat/controller_state', '/clock')
-DEFAULT_TOPICS = (*LOOP, '/diagnostics', '/parameter_events', '/rosout')
+DEFAULT_TOPICS = (*LOOP, '/flexsat/run', '/diagnostics', '/parameter_events', '/rosout')
 
 
 @dataclass
@@ -125,7 +128,7 @@ def missing_samples(run: RunRecord) -> dict:
     K = run.status['cycles']
     stamps = collections.defaultdict(set)
     for msg in read_bag(run.bag, LOOP):
-        stamps[msg.topic].add(msg.publish_time_ns)
+        stamps[msg.topic].add(leading_stamp_ns(msg.data))
     expected = {'/flexsat/measurement': K, '/flexsat/torque': K, '/flexsat/controller_state': K,
                 '/flexsat/truth': K + 1, '/clock': K + 1, '/flexsat/reference': K + 2}
     return {t: (len(stamps[t]), n) for t, n in expected.items() if len(stamps[t]) != n}
@@ -177,7 +180,7 @@ def test_counts_match_what_the_nodes_published(recorded):
     # Distinct stamps: every sample once.
     stamps = collections.defaultdict(set)
     for msg in read_bag(recorded.bag, LOOP):
-        stamps[msg.topic].add(msg.publish_time_ns)
+        stamps[msg.topic].add(leading_stamp_ns(msg.data))
     T = 10_000_000
     assert stamps['/flexsat/measurement'] == {k * T for k in range(K)}
     assert stamps['/flexsat/torque'] == {k * T for k in range(K)}
@@ -194,18 +197,19 @@ def test_times_qos_and_run_info(recorded):
 
     last_log = {}
     for msg in read_bag(recorded.bag):
-        # publish time = the message's own leading stamp
+        # the leading stamp of the bytes is the message's own stamp
         if msg.topic == '/clock':
             stamp = deserialize_message(msg.data, Clock).clock
-            assert msg.publish_time_ns == stamp.sec * 10**9 + stamp.nanosec
+            assert leading_stamp_ns(msg.data) == stamp.sec * 10**9 + stamp.nanosec
         elif msg.topic in ('/flexsat/measurement', '/flexsat/truth'):
             stamp = deserialize_message(msg.data, JointState).header.stamp
-            assert msg.publish_time_ns == stamp.sec * 10**9 + stamp.nanosec
-        # log time = wall-clock receive time, in order per topic
+            assert leading_stamp_ns(msg.data) == stamp.sec * 10**9 + stamp.nanosec
+        # log time = wall-clock receive time, in order per topic; publish time = send time, before it
         assert abs(msg.log_time_ns - time.time_ns()) < 600e9
+        assert 0 <= msg.log_time_ns - msg.publish_time_ns < 5e9
         assert msg.log_time_ns >= last_log.get(msg.topic, 0)
         last_log[msg.topic] = msg.log_time_ns
-    meta = bag_run.bag_metadata(recorded.bag)
+    meta = bag_metadata.read(recorded.bag)
     assert meta['version'] == 9 and meta['storage_identifier'] == 'mcap'
     qos = {e['topic_metadata']['name']: e['topic_metadata']['offered_qos_profiles']
            for e in meta['topics_with_message_count']}
@@ -213,15 +217,39 @@ def test_times_qos_and_run_info(recorded):
         assert qos[topic] and all(q['reliability'] == 'reliable' and q['durability'] == 'volatile'
                                   for q in qos[topic]), topic
     custom = meta['custom_data']
-    assert custom[recorder.RUN_CASE_KEY] == 'A1'
-    assert yaml.safe_load(custom[recorder.RUN_PARAMS_KEY]) == yaml.safe_load(
+    assert custom[interface.BAG_CASE] == 'A1'
+    assert yaml.safe_load(custom[interface.BAG_RUN_PARAMS]) == yaml.safe_load(
         recorded.run_params.read_text())
-    assert (recorder.RUN_PARAMS_KEY, recorder.RUN_CASE_KEY) == (bag_run.RUN_PARAMS_KEY,
-                                                                 bag_run.RUN_CASE_KEY)
-    values, found = bag_run.run_parameters(recorded.bag)
+    values, found = bag_run.run_parameters(custom)
     assert found and values == recorded.values
     # The same custom_data is in the MCAP file's rosbag2 metadata record.
-    assert bag_run._mcap_custom_data(recorded.bag)[recorder.RUN_CASE_KEY] == 'A1'
+    copy = recorded.bag.parent / 'no_metadata_yaml'
+    if not copy.exists():
+        shutil.copytree(recorded.bag, copy)
+        (copy / 'metadata.yaml').unlink()
+    with BagReader(copy) as reader:
+        assert reader.custom_data == custom
+
+
+def test_loss_counts_and_verdict(recorded):
+    """Per topic, what the publishers numbered against what the bag holds: nothing lost; the plant's
+    counters agree; the recorder and `flexsat report` call the run complete."""
+    custom = bag_metadata.read(recorded.bag)['custom_data']
+    loss = yaml.safe_load(custom[interface.BAG_LOSS])
+    counts = {t: ti.message_count for t, ti in bag_info(recorded.bag).topics.items()}
+    for topic in LOOP:
+        assert loss[topic]['lost'] == 0 and loss[topic]['publishers'] == 1, (topic, loss[topic])
+        assert loss[topic]['published'] == loss[topic]['recorded'] == counts[topic], topic
+    for topic, n in expected_counts(recorded.status).items():
+        assert loss[topic]['published'] == n
+    assert yaml.safe_load(custom[interface.BAG_RUN_STATUS]) == {'complete': True, 'partial': False,
+                                                                 'reasons': []}
+    assert 'run complete' in recorded.recorder_output
+    r = subprocess.run([sys.executable, '-m', 'flexsat_ros.tools.cli', 'report', str(recorded.bag),
+                        '--json'], capture_output=True, text=True, timeout=60)
+    out = json.loads(r.stdout)
+    assert out['complete'] and out['healthy'] and not out['partial'], out['reasons']
+    assert out['loss']['/flexsat/torque']['lost'] == 0
 
 
 def test_mcap_decoder_reads_every_message(recorded):
@@ -284,15 +312,23 @@ def test_sigkill_loses_at_most_the_last_flush_period(procs, tmp_path):
     for topic, n in expected_counts(run.status).items():
         assert counts[topic] == n, topic
     assert counts['/flexsat/controller_state'] == run.status['cycles']
-    meta = bag_run.bag_metadata(run.bag)           # metadata.yaml lags by at most one chunk
+    meta = bag_metadata.read(run.bag)              # metadata.yaml lags by at most one chunk
     assert 0 < meta['message_count'] <= sum(counts.values())
-    tr, values = bag_run.load(run.bag)             # a killed run still loads
-    assert len(tr.u) == run.status['cycles'] and values['duration'] == 2.0
+    rec = bag_run.load_run(run.bag)                # a killed run still loads, and says it is partial
+    assert len(rec.trajectory.u) == run.status['cycles'] and rec.values['duration'] == 2.0
+    verdict = rec.verdict()
+    assert verdict['partial'] and not verdict['complete'] and 'bag unfinished' in verdict['reasons'][0]
     from rosbags.highlevel import AnyReader
     with pytest.raises(Exception):
         with AnyReader([run.bag]) as reader:
             for _ in reader.messages():
                 pass
+    r = subprocess.run([sys.executable, '-m', 'flexsat_ros.tools.cli', 'bag', 'recover', str(run.bag)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and 'finished' in r.stdout, r.stderr
+    with AnyReader([run.bag]) as reader:          # now rosbags reads every message
+        assert collections.Counter(c.topic for c, _, _ in reader.messages()) == counts
+    assert bag_run.load_run(run.bag).verdict()['partial']
 
 
 FLOOD = '''
@@ -300,7 +336,7 @@ import sys, time, rclpy
 from rclpy.duration import Duration
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from flexsat_ros.nodes.recorder import use_fastdds_profile
+from flexsat_ros.nodes.fastdds import use_fastdds_profile
 use_fastdds_profile(heartbeat_period=0.01)   # the final heartbeats tell the reader what is gone
 rclpy.init()
 node = rclpy.create_node('flood')
@@ -318,9 +354,9 @@ pub.wait_for_all_acked(Duration(seconds=10))
 
 
 def test_lost_messages_are_reported(procs, tmp_path):
-    """A reliable publisher with history depth 1 floods the recorder: what the middleware could
-    not deliver is reported as lost (summary, bag metadata); recorded + lost = sent (the
-    publisher waits until the recorder has acknowledged: then it knows what it lost)."""
+    """A reliable publisher with history depth 1 floods the recorder: what it could not deliver
+    shows as gaps in its sequence numbers, reported as lost (summary, bag metadata, exit status 1);
+    recorded + lost = sent."""
     sent = 30000
     bag = tmp_path / 'flood'
     rec = procs.start_node('recorder', ['--bag', str(bag), '--topics', '/flexsat/truth'])
@@ -328,16 +364,17 @@ def test_lost_messages_are_reported(procs, tmp_path):
     pub = procs.start([sys.executable, '-c', FLOOD, str(sent)], name='flood')
     assert pub.wait(60) == 0, pub.output()
     rec.stop()
-    assert rec.returncode == 0, rec.output()
     recorded = bag_info(bag).topics['/flexsat/truth'].message_count
-    match = re.search(r'/flexsat/truth\s+(\d+)(?:\s+\((\d+) lost\))?$', rec.output(), re.M)
+    match = re.search(r'/flexsat/truth\s+(\d+)(?:\s+\((\d+) lost of (\d+) published\))?$', rec.output(),
+                      re.M)
     assert match and int(match.group(1)) == recorded, rec.output()
     lost = int(match.group(2) or 0)
     print(f'flood of {sent}: recorded {recorded}, lost {lost}')
     assert recorded + lost == sent
-    if lost:
-        meta_lost = yaml.safe_load(bag_run.bag_metadata(bag)['custom_data'][recorder.LOST_KEY])
-        assert meta_lost == {'/flexsat/truth': lost}
+    assert rec.returncode == (1 if lost else 0), rec.output()
+    loss = yaml.safe_load(bag_metadata.read(bag)['custom_data'][interface.BAG_LOSS])
+    assert loss['/flexsat/truth'] == {'published': sent, 'recorded': recorded, 'lost': lost,
+                                      'publishers': 1, 'before_subscribed': 0}
 
 
 def test_existing_bag_directory_is_an_error(tmp_path, ros_environ):
@@ -353,15 +390,17 @@ def test_existing_bag_directory_is_an_error(tmp_path, ros_environ):
 def test_disk_full_is_an_error(tmp_path, ros_environ):
     """A file size limit (EFBIG, reported like ENOSPC): one line, exit 2, bag still readable."""
     bag = tmp_path / 'full'
-    cmd = (f'ulimit -f 24; exec {sys.executable} -m flexsat_ros.nodes.recorder --bag {bag} '
+    cmd = (f'ulimit -f 12; exec {sys.executable} -m flexsat_ros.nodes.recorder --bag {bag} '
            '--flush-period 0.05')
     proc = subprocess.Popen(['bash', '-c', cmd], env=ros_environ, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    try:
-        out, err = proc.communicate(timeout=1)  # it may fail already, or wait for messages
-    except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGINT)     # closing adds every topic's schema: > 24 KiB
-        out, err = proc.communicate(timeout=30)
+    deadline = time.monotonic() + 30     # it may fail at once, or wait for messages
+    while proc.poll() is None and not (bag / 'metadata.yaml').exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)                      # past the start: the stop signal finds its handler
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)  # closing adds every topic's schema: > 12 KiB
+    out, err = proc.communicate(timeout=30)
     assert proc.returncode == 2, (out, err)
     lines = [ln for ln in err.splitlines() if 'recorder: error' in ln]
     assert len(lines) == 1 and 'disk full writing bag' in lines[0], err
@@ -384,7 +423,21 @@ def test_leading_stamp_parsing():
 
     msg = WrenchStamped()
     msg.header.stamp = Time(sec=12, nanosec=345)
-    assert recorder.leading_stamp_ns(serialize_message(msg)) == 12_000_000_345
-    assert recorder.leading_stamp_ns(b'\x00\x01\x00\x00') is None
+    assert leading_stamp_ns(serialize_message(msg)) == 12_000_000_345
+    assert leading_stamp_ns(b'\x00\x01\x00\x00') is None
     big_endian = b'\x00\x00\x00\x00' + (3).to_bytes(4, 'big') + (7).to_bytes(4, 'big')
-    assert recorder.leading_stamp_ns(big_endian) == 3_000_000_007
+    assert leading_stamp_ns(big_endian) == 3_000_000_007
+
+
+def test_sequence_gaps_are_losses():
+    from flexsat_ros.nodes.loss import Loss
+    one = Loss()
+    for seq in (1, 2, 3, 7, 8):
+        one.add(seq, publishers=1)
+    assert one.stats() == {'published': 8, 'recorded': 5, 'lost': 3, 'publishers': 1,
+                           'before_subscribed': 0}
+    two = Loss()    # two publishers interleaved, one joined late (first seen at 4), one gap
+    for seq in (1, 4, 2, 5, 3, 6, 9):
+        two.add(seq, publishers=2)
+    assert two.stats() == {'published': 9, 'recorded': 7, 'lost': 2, 'publishers': 2,
+                           'before_subscribed': 3}

@@ -22,7 +22,7 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 
 from . import metadata
-from .recover import finish_file, has_summary, is_finished, scan
+from .recover import has_summary, scan
 from .errors import BagError
 from .schema import parse_qos_yaml
 

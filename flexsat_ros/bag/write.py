@@ -29,13 +29,14 @@ from pathlib import Path
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
+from .. import params
 from . import metadata
-from .recover import finish_file, has_summary, is_finished, scan
+from .recover import finish_file, is_finished
 from .errors import BagError, BagExistsError
 from .schema import full_type, message_definition, parse_qos_yaml, type_description_hash
 
 LIBRARY = f'flexsat_ros.bag ({LIBRARY_IDENTIFIER})'
-DEFAULT_CHUNK_SIZE = 768 * 1024   # rosbag2_storage_mcap / libmcap default
+DEFAULT_CHUNK_SIZE = params.BY_NAME['chunk_size'].default
 COMPRESSIONS = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4, 'none': CompressionType.NONE}
 _NEVER = 1 << 62                  # the Writer's own chunk size: chunks are cut here, not by it
 _MSG_OVERHEAD = 31                # opcode, length, channel id, sequence, log and publish time

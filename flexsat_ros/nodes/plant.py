@@ -281,7 +281,7 @@ class PlantNode(Node):
         self.done = True
         self._publish_diagnostics()
 
-    def on_exit(self):
+    def on_exit(self, interrupted: bool = False):
         """Let the last messages leave before the participant goes."""
         for pub in (self.pub_truth, self.pub_clock, self.pub_diag):
             pub.wait_for_all_acked(Duration(seconds=2.0))

@@ -1,56 +1,56 @@
 """The replay node: publishes a bag's messages again, with their recorded types and QoS.
 
-    flexsat replay BAG [--topics T ...] [--remap FROM=TO ...] [--rate X | --fast] [--clock]
+    flexsat replay BAG [--topics T ...] [--remap FROM=TO ...] [--rate X | --sim-time | --fast] [--clock]
                        [--loop] [--start-offset S] [--wait-for-subscribers N] [--delay S]
-    ros2 run flexsat_ros replay BAG ...      (or --ros-args -p bag:=BAG -p rate:=2.0 ...)
+    python -m flexsat_ros.nodes.replay --ros-args -p replay_bag:=BAG -p rate:=2.0 ...
 
-Timing: by default each message goes out at its recorded log (receive) time, relative to the first
-one replayed, divided by ``rate``. With ``fast`` the messages go out back to back in recorded
-order, as fast as the subscribers acknowledge them: each reliable writer keeps ``FAST_DEPTH``
-messages for repair and, every ``FAST_WINDOW`` messages, waits until every subscriber has
-acknowledged them. DDS acknowledges receipt, not processing: a subscriber whose own history is
-shorter than its backlog can still drop (to drive a lockstep controller, `flexsat regress` waits
-for each answer). Under Fast DDS (and no profile file of the user's) this process's writers
-heartbeat every 10 ms, so acknowledgements arrive in milliseconds, and the participant announces
-itself every 0.2 s (see recorder.use_fastdds_profile).
+Parameters: the ``replay`` rows of flexsat_ros.params.TABLE; the options override them.
 
-``clock``: publish /clock from the recorded stamps (the messages' publish times, which the
-recorder takes from their header stamps) instead of replaying the recorded /clock: one tick
-before each sim-time message whose stamp is later than the last tick.
+Pacing (``pacing``): ``log`` (the default) sends each message at its recorded log (receive) time,
+relative to the first one replayed, divided by ``rate``: the bag plays as it was recorded. ``sim``
+(``--sim-time``) paces by sim time instead: /clock and the header stamps of the sim-stamped topics,
+divided by ``rate``; a lockstep bag (recorded at about 15x real time) then plays at simulated speed.
+``fast`` sends back to back in recorded order, as fast as the subscribers acknowledge: each reliable
+writer keeps ``FAST_DEPTH`` messages for repair and, every ``FAST_WINDOW`` messages, waits until every
+subscriber has acknowledged them (DDS acknowledges receipt, not processing). Under Fast DDS this
+process's writers heartbeat every 10 ms and the participant announces itself every 0.2 s.
 
-QoS per topic from the bag's metadata.yaml (the publishers' offered profiles): reliable unless a
-publisher was best effort, transient local only if all were, finite deadline/lifespan kept,
-history keep last with depth max(recorded, 100). ``topics`` selects (default: every topic in the
-bag), ``remap`` renames on output, ``start_offset`` skips the first seconds of the bag, ``loop``
-repeats until interrupted. A bag the recorder could not finish is replayed up to its last complete
-chunk, with a warning. A missing or corrupt bag, an unknown topic or an uninstalled type: one line
-on stderr, exit status 2.
+``clock``: publish /clock from the recorded header stamps instead of replaying the recorded /clock: one
+tick before each sim-stamped message whose stamp is later than the last tick.
+
+QoS per topic from the bag's metadata (the publishers' offered profiles): reliable unless a publisher
+was best effort, transient local only if all were, finite deadline/lifespan kept, history keep last with
+depth max(recorded, 100). ``replay_topics`` selects (default: every topic in the bag), ``remap`` renames
+on output, ``start_offset`` skips the first seconds of the bag, ``loop`` repeats until interrupted. A bag
+the recorder could not finish is replayed up to its last complete chunk, with a warning. A missing or
+corrupt bag, an unknown topic or an uninstalled type: one line on stderr, exit status 2.
+
+Playback runs in a thread of its own while the node spins (nodes/spin.run_node); SIGINT/SIGTERM stop it
+between two messages.
 """
 from __future__ import annotations
 
 import argparse
-import signal
+import functools
 import sys
+import threading
 import time
-from pathlib import Path
 
-import rclpy
 import yaml
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
-                       ReliabilityPolicy)
-from rclpy.signals import SignalHandlerOptions
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 from .. import bag as bagmod
 from .. import interface as m
-from .spin import command_line
-from .recorder import StartupError, message_class, use_fastdds_profile
+from . import parameters
+from .fastdds import use_fastdds_profile
+from .raw import StartupError, leading_stamp_ns, message_class
+from .spin import command_line, run_node
 
-#: Topics whose stamps are wall time, never sim time (not used for a generated /clock).
-WALL_STAMPED = ('/rosout', '/parameter_events', m.DIAGNOSTICS.name)
+#: Topics whose stamps are wall time, never sim time (not used for a generated /clock or sim pacing).
+WALL_STAMPED = ('/rosout', '/parameter_events')
 MIN_DEPTH = 100      # writer history at least: DDS can repair a sample while it is kept
 FAST_DEPTH = 1000    # fast mode: writer history, so DDS can repair anything in flight
 FAST_WINDOW = 500    # fast mode: messages per topic between waits for every acknowledgement
@@ -58,50 +58,6 @@ ACK_TIMEOUT = 5.0    # s for subscribers to acknowledge a window (and at the end
 HEARTBEAT_PERIOD = 0.01   # s: Fast DDS writer heartbeat period we ask for (default 3 s)
 
 _INFINITE_S = 9223372036
-
-
-def _descriptor(name, ptype, description, *, float_range=None, int_range=None):
-    d = ParameterDescriptor(name=name, type=ptype, description=description, read_only=True)
-    if float_range:
-        d.floating_point_range = [FloatingPointRange(from_value=float(float_range[0]),
-                                                     to_value=float(float_range[1]), step=0.0)]
-    if int_range:
-        d.integer_range = [IntegerRange(from_value=int_range[0], to_value=int_range[1], step=1)]
-    return d
-
-
-_T = ParameterType
-#: The replay node's parameters: name -> (default, descriptor). All read-only (fixed at start).
-PARAMETERS = {
-    'bag': ('', _descriptor('bag', _T.PARAMETER_STRING, 'bag directory to replay')),
-    'topics': ([''], _descriptor('topics', _T.PARAMETER_STRING_ARRAY,
-                                 'topics to replay (bag names); empty: all')),
-    'remap': ([''], _descriptor('remap', _T.PARAMETER_STRING_ARRAY,
-                                'output renames, each "from=to" (bag name to published name)')),
-    'rate': (1.0, _descriptor('rate', _T.PARAMETER_DOUBLE,
-                              'playback speed factor on the recorded timing [-]',
-                              float_range=(1e-3, 1e6))),
-    'fast': (False, _descriptor('fast', _T.PARAMETER_BOOL,
-                                'ignore recorded timing: publish as fast as subscribers '
-                                'acknowledge')),
-    'clock': (False, _descriptor('clock', _T.PARAMETER_BOOL,
-                                 'publish /clock from the recorded stamps instead of replaying '
-                                 'the recorded /clock')),
-    'loop': (False, _descriptor('loop', _T.PARAMETER_BOOL, 'repeat until interrupted')),
-    'start_offset': (0.0, _descriptor('start_offset', _T.PARAMETER_DOUBLE,
-                                      'skip this much of the bag from its start [s]',
-                                      float_range=(0.0, 1e9))),
-    'wait_for_subscribers': (0, _descriptor('wait_for_subscribers', _T.PARAMETER_INTEGER,
-                                            'before starting, wait until every replayed topic has '
-                                            'this many subscribers', int_range=(0, 1000))),
-    'wait_timeout': (10.0, _descriptor('wait_timeout', _T.PARAMETER_DOUBLE,
-                                       'longest wait for subscribers [s] (then start anyway)',
-                                       float_range=(0.0, 3600.0))),
-    'delay': (0.5, _descriptor('delay', _T.PARAMETER_DOUBLE,
-                               'pause before the first message, after waiting for subscribers: '
-                               'their side of the match may complete later than ours [s]',
-                               float_range=(0.0, 3600.0))),
-}
 
 
 def _policy(enum, name: str, default):
@@ -149,15 +105,11 @@ def qos_from_offered(profiles: list) -> QoSProfile:
     return qos
 
 
-def recorded_qos(bag_dir) -> dict[str, list]:
-    """topic -> offered QoS profiles, from metadata.yaml ({} where it says nothing)."""
-    try:
-        doc = yaml.safe_load((Path(bag_dir) / 'metadata.yaml').read_text(encoding='utf-8'))
-        entries = doc['rosbag2_bagfile_information']['topics_with_message_count']
-    except (OSError, yaml.YAMLError, KeyError, TypeError):
-        return {}
+def recorded_qos(meta: dict | None) -> dict[str, list]:
+    """topic -> offered QoS profiles, from the bag's metadata ({} where it says nothing)."""
     out = {}
-    for e in entries or []:
+    entries = (meta or {}).get('topics_with_message_count')
+    for e in entries if isinstance(entries, list) else []:
         try:
             meta = e['topic_metadata']
             q = meta.get('offered_qos_profiles') or []
@@ -186,80 +138,121 @@ class Playlist:
 
     def __init__(self, bag_dir: str, topics: list[str], start_offset: float):
         self.bag_dir = bag_dir
-        with bagmod.BagReader(bag_dir) as reader:
-            self.info = reader.info()
-            unknown = [t for t in topics if t not in self.info.topics]
-            if unknown:
-                raise StartupError(f'unknown topic {", ".join(unknown)} in {bag_dir}; the bag has: '
-                                   f'{", ".join(sorted(self.info.topics)) or "no topics"}')
-            self.topics = {t: self.info.topics[t].type_name for t in (topics or self.info.topics)}
-            self.messages = list(reader.messages(list(self.topics)))
+        try:
+            with bagmod.BagReader(bag_dir) as reader:
+                self.info = reader.info()
+                self.qos = recorded_qos(reader.meta)
+                unknown = [t for t in topics if t not in self.info.topics]
+                if unknown:
+                    raise StartupError(f'unknown topic {", ".join(unknown)} in {bag_dir}; the bag has: '
+                                       f'{", ".join(sorted(self.info.topics)) or "no topics"}')
+                self.topics = {t: self.info.topics[t].type_name for t in (topics or self.info.topics)}
+                self.messages = list(reader.messages(list(self.topics)))
+        except bagmod.BagError as exc:
+            raise StartupError(str(exc)) from None
         if not self.messages:
             raise StartupError(f'no messages to replay in {bag_dir}'
                                + ('' if self.info.complete else ' (bag incomplete)'))
         if start_offset > 0:   # from the start of the bag (all topics), as ros2 bag play
-            first = min([msg.log_time_ns for msg in self.messages[:1]]
-                        + ([self.info.start_ns] if self.info.message_count else []))
+            first = min(self.messages[0].log_time_ns, self.info.start_ns or self.messages[0].log_time_ns)
             cut = first + int(round(start_offset * 1e9))
             self.messages = [msg for msg in self.messages if msg.log_time_ns >= cut]
             if not self.messages:
                 raise StartupError(f'start offset {start_offset:g} s is past the end of {bag_dir}')
+        self.wall_stamped = {t for t in self.topics if '/' + t.lstrip('/') in WALL_STAMPED}
+
+    def sim_stamp(self, msg) -> int | None:
+        """The sim time a message carries (/clock, or its leading header stamp), None if wall-stamped."""
+        if msg.topic in self.wall_stamped:
+            return None
+        return leading_stamp_ns(msg.data)
+
+    def due_times(self, pacing: str, rate: float) -> list[float]:
+        """Seconds after the start at which each message goes out (``fast``: all zero)."""
+        if pacing == 'fast':
+            return [0.0] * len(self.messages)
+        if pacing == 'log':
+            t0 = self.messages[0].log_time_ns
+            return [(msg.log_time_ns - t0) * 1e-9 / rate for msg in self.messages]
+        out, now, t0 = [], None, None
+        for msg in self.messages:   # sim time never goes back: a late stamp goes out at once
+            stamp = self.sim_stamp(msg)
+            if stamp is not None:
+                t0 = stamp if t0 is None else t0
+                now = stamp if now is None else max(now, stamp)
+            out.append(0.0 if now is None else (now - t0) * 1e-9 / rate)
+        return out
 
 
 class ReplayNode(Node):
-    def __init__(self, *, parameter_overrides=(), **kwargs):
-        super().__init__('replay', parameter_overrides=list(parameter_overrides), **kwargs)
-        self.v = {}
-        for name, (default, desc) in PARAMETERS.items():
-            try:
-                self.v[name] = self.declare_parameter(name, default, desc).value
-            except Exception as exc:  # type mismatch or out of range in an override
-                raise StartupError(f'parameter {name}: {exc}') from None
-        self.pubs = {}
+    def __init__(self, *, parameter_overrides=()):
+        super().__init__('replay', parameter_overrides=list(parameter_overrides))
+        v = self.v = parameters.declare(self, 'replay')
+        if not v['replay_bag']:
+            raise StartupError('no bag given (flexsat replay BAG, or -p replay_bag:=DIR)')
+        self.playlist = Playlist(v['replay_bag'], v['replay_topics'].split(), v['start_offset'])
+        self.pubs, self.reliable = {}, {}
         self.pub_clock = None
-        self.published = 0
-        self.loops = 0
-        self._clocks = 0
+        self.published = self.loops = self._clocks = 0
+        self._setup()
+        self.stopping = threading.Event()
+        self.finished = False
+        self.t_start = time.monotonic()
+        p = self.playlist
+        if not p.info.complete:
+            print(f'replay: warning: {p.bag_dir} is incomplete (recorder did not finish); replaying the '
+                  f'{len(p.messages)} messages up to its last complete chunk', file=sys.stderr, flush=True)
+        mode = {'fast': 'as fast as acknowledged', 'log': f'at rate {v["rate"]:g}',
+                'sim': f'at rate {v["rate"]:g} of sim time'}[v['pacing']]
+        print(f'replaying {len(p.messages)} messages on {len(self.pubs)} topics from {p.bag_dir} {mode}'
+              + (' with /clock from the stamps' if v['clock'] else '') + (', looping' if v['loop'] else ''),
+              flush=True)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
 
-    def setup(self, playlist: Playlist) -> None:
+    def _setup(self) -> None:
         """One publisher per replayed topic, with the recorded type and QoS."""
-        v = self.v
-        self.playlist = playlist
-        remaps = parse_remaps([r for r in v['remap'] if r])
-        if unknown := [r for r in remaps if r not in playlist.topics]:
+        v, p = self.v, self.playlist
+        remaps = parse_remaps(v['remap'].split())
+        if unknown := [r for r in remaps if r not in p.topics]:
             raise StartupError(f'remap of unknown topic {", ".join(unknown)}; replayed topics: '
-                               f'{", ".join(sorted(playlist.topics))}')
-        qos = recorded_qos(playlist.bag_dir)
-        self.clock_from_stamps = v['clock']
-        self.reliable = {}
-        for topic, type_name in playlist.topics.items():
-            if self.clock_from_stamps and topic in (m.CLOCK.name, m.CLOCK.name.lstrip('/')):
+                               f'{", ".join(sorted(p.topics))}')
+        fast = v['pacing'] == 'fast'
+        for topic, type_name in p.topics.items():
+            if v['clock'] and '/' + topic.lstrip('/') == m.CLOCK.name:
                 continue
-            cls = message_class(type_name)
-            profile = qos_from_offered(qos.get(topic, []))
-            if v['fast']:
-                profile.depth = max(profile.depth, FAST_DEPTH)
-            pub = self.create_publisher(cls, remaps.get(topic, topic), profile)
-            self.pubs[topic] = pub
+            profile = qos_from_offered(p.qos.get(topic, []))
+            profile.depth = max(profile.depth, FAST_DEPTH) if fast else profile.depth
+            self.pubs[topic] = self.create_publisher(message_class(type_name), remaps.get(topic, topic),
+                                                     profile)
             self.reliable[topic] = profile.reliability == ReliabilityPolicy.RELIABLE
-        if self.clock_from_stamps:
+        if v['clock']:
             from rosgraph_msgs.msg import Clock
             self._clock_msg = Clock()
-            profile = qos_from_offered(
-                qos.get(m.CLOCK.name, [{'reliability': 'reliable', 'durability': 'volatile'}]))
-            if v['fast']:
-                profile.depth = max(profile.depth, FAST_DEPTH)
+            profile = qos_from_offered(p.qos.get(m.CLOCK.name, []))
+            profile.depth = max(profile.depth, FAST_DEPTH) if fast else profile.depth
             self.pub_clock = self.create_publisher(Clock, m.CLOCK.name, profile)
 
     def all_publishers(self):
         return list(self.pubs.values()) + ([self.pub_clock] if self.pub_clock else [])
 
-    def wait_for_subscribers(self) -> None:
+    def _run(self) -> None:
+        try:
+            self._wait_for_subscribers()
+            if self.stopping.wait(self.v['delay']):   # a subscriber's side of the match may come later
+                return
+            self.t_start = time.monotonic()
+            while not self.stopping.is_set():
+                self.play_once()
+                if not self.v['loop']:
+                    break
+        finally:
+            self.finished = True
+
+    def _wait_for_subscribers(self) -> None:
         n, timeout = self.v['wait_for_subscribers'], self.v['wait_timeout']
-        if n <= 0:
-            return
         deadline = time.monotonic() + timeout
-        while True:
+        while n > 0 and not self.stopping.is_set():
             short = [p.topic_name for p in self.all_publishers() if p.get_subscription_count() < n]
             if not short:
                 return
@@ -267,47 +260,48 @@ class ReplayNode(Node):
                 self.get_logger().warning(f'fewer than {n} subscriber(s) on {", ".join(short)} '
                                           f'after {timeout:g} s: starting anyway')
                 return
-            time.sleep(0.02)
+            self.stopping.wait(0.02)
 
     def play_once(self) -> None:
-        msgs = self.playlist.messages
-        fast, rate = self.v['fast'], self.v['rate']
-        pubs, reliable = self.pubs, self.reliable
-        wall_stamped = {t for t in pubs if t in WALL_STAMPED or '/' + t.lstrip('/') in WALL_STAMPED}
+        p, fast = self.playlist, self.v['pacing'] == 'fast'
         last_clock = -1
-        t0_bag = msgs[0].log_time_ns
         t0 = time.monotonic()
         ack = Duration(seconds=ACK_TIMEOUT)
-        sent = dict.fromkeys(pubs, 0)
-        for msg in msgs:
-            pub = pubs.get(msg.topic)
+        sent = dict.fromkeys(self.pubs, 0)
+        for msg, due in zip(p.messages, p.due_times(self.v['pacing'], self.v['rate'])):
+            pub = self.pubs.get(msg.topic)
             if pub is None:
                 continue
-            if not fast:
-                delay = t0 + (msg.log_time_ns - t0_bag) * 1e-9 / rate - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-            if (self.pub_clock is not None and msg.topic not in wall_stamped
-                    and msg.publish_time_ns > last_clock):
-                last_clock = msg.publish_time_ns
-                m.set_stamp(self._clock_msg.clock, last_clock)
+            if (delay := t0 + due - time.monotonic()) > 0 and self.stopping.wait(delay):
+                return
+            if self.stopping.is_set():
+                return
+            stamp = p.sim_stamp(msg) if self.pub_clock is not None else None
+            if stamp is not None and stamp > last_clock:
+                last_clock = stamp
+                m.set_stamp(self._clock_msg.clock, stamp)
                 self.pub_clock.publish(self._clock_msg)
-                if fast:
-                    self._clocks += 1
-                    if self._clocks % FAST_WINDOW == 0:
-                        self.pub_clock.wait_for_all_acked(ack)
+                self._clocks += 1
+                if fast and self._clocks % FAST_WINDOW == 0:
+                    self.pub_clock.wait_for_all_acked(ack)
             pub.publish(msg.data)
             self.published += 1
-            if fast and reliable[msg.topic]:
+            if fast and self.reliable[msg.topic]:
                 sent[msg.topic] += 1
                 if sent[msg.topic] % FAST_WINDOW == 0:
                     pub.wait_for_all_acked(ack)
         self.loops += 1
 
-    def finish(self) -> None:
-        """Let the last messages reach the subscribers before the participant goes."""
-        for pub in self.all_publishers():
-            pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
+    def on_exit(self, interrupted: bool = False) -> None:
+        """Stop the playback, let the last messages reach the subscribers, say what was sent."""
+        self.stopping.set()
+        self._thread.join()
+        if not interrupted:
+            for pub in self.all_publishers():
+                pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
+        if self.published:
+            print(f'replayed {self.published} messages ({self.loops} complete pass(es)) in '
+                  f'{time.monotonic() - self.t_start:.3f} s', flush=True)
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
@@ -319,8 +313,11 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                     help='publish bag topic FROM as TO (repeatable; "FROM:=TO" would be taken '
                          'by ROS as a remap rule)')
     ap.add_argument('--rate', type=float, help='speed factor on the recorded timing (default 1)')
-    ap.add_argument('--fast', action='store_true', default=None,
-                    help='as fast as subscribers acknowledge, ignoring the recorded timing')
+    pacing = ap.add_mutually_exclusive_group()
+    pacing.add_argument('--sim-time', dest='pacing', action='store_const', const='sim',
+                        help='pace by sim time (/clock, header stamps) instead of the recorded log times')
+    pacing.add_argument('--fast', dest='pacing', action='store_const', const='fast',
+                        help='as fast as subscribers acknowledge, ignoring the recorded timing')
     ap.add_argument('--clock', action='store_true', default=None,
                     help='publish /clock from the recorded stamps')
     ap.add_argument('--loop', action='store_true', default=None, help='repeat until interrupted')
@@ -330,79 +327,27 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     ap.add_argument('--wait-timeout', type=float, metavar='S',
                     help='longest wait for subscribers (default 10 s)')
     ap.add_argument('--delay', type=float, metavar='S',
-                    help='pause before the first message (default 0.5 s), after the wait for '
-                         'subscribers')
+                    help='pause before the first message (default 0.5 s), after the wait for subscribers')
     return ap
 
 
-def _params_from_options(opts) -> list[Parameter]:
-    out = []
-    for opt, name, kind in (('bag', 'bag', str), ('rate', 'rate', float), ('fast', 'fast', bool),
-                            ('clock', 'clock', bool), ('loop', 'loop', bool),
-                            ('start_offset', 'start_offset', float),
-                            ('wait_for_subscribers', 'wait_for_subscribers', int),
-                            ('wait_timeout', 'wait_timeout', float),
-                            ('delay', 'delay', float)):
-        value = getattr(opts, opt)
-        if value is not None:
-            out.append(Parameter(name, value=kind(value)))
+def _overrides(opts) -> list[Parameter]:
+    out = [Parameter(name, value=getattr(opts, opt)) for opt, name in (
+        ('bag', 'replay_bag'), ('rate', 'rate'), ('pacing', 'pacing'), ('clock', 'clock'), ('loop', 'loop'),
+        ('start_offset', 'start_offset'), ('wait_for_subscribers', 'wait_for_subscribers'),
+        ('wait_timeout', 'wait_timeout'), ('delay', 'delay')) if getattr(opts, opt) is not None]
     if opts.topics:
-        out.append(Parameter('topics', value=list(opts.topics)))
+        out.append(Parameter('replay_topics', value=' '.join(opts.topics)))
     if opts.remap:
-        out.append(Parameter('remap', value=list(opts.remap)))
+        out.append(Parameter('remap', value=' '.join(opts.remap)))
     return out
-
-
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
 
 
 def main(args=None):
     args, prog, opts = command_line(args, 'replay', build_parser)
     use_fastdds_profile(heartbeat_period=HEARTBEAT_PERIOD)
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
-    node = None
-    status = 0
-    t_start = time.monotonic()
-    try:
-        node = ReplayNode(parameter_overrides=_params_from_options(opts))
-        bag_dir = node.v['bag']
-        if not bag_dir:
-            raise StartupError('no bag given (flexsat replay BAG, or -p bag:=DIR)')
-        playlist = Playlist(bag_dir, [t for t in node.v['topics'] if t], node.v['start_offset'])
-        if not playlist.info.complete:
-            print(f'{prog}: warning: {bag_dir} is incomplete (recorder did not finish); '
-                  f'replaying the {len(playlist.messages)} messages up to its last complete chunk',
-                  file=sys.stderr, flush=True)
-        node.setup(playlist)
-        mode = 'as fast as acknowledged' if node.v['fast'] else f'at rate {node.v["rate"]:g}'
-        print(f'replaying {len(playlist.messages)} messages on {len(node.pubs)} topics from '
-              f'{bag_dir} {mode}' + (' with /clock from the stamps' if node.v['clock'] else '')
-              + (', looping' if node.v['loop'] else ''), flush=True)
-        node.wait_for_subscribers()
-        if node.v['delay'] > 0:   # a subscriber's side of the match may come later than ours
-            time.sleep(node.v['delay'])
-        t_start = time.monotonic()
-        while True:
-            node.play_once()
-            if not node.v['loop']:
-                break
-        node.finish()
-    except KeyboardInterrupt:
-        pass
-    except (StartupError, bagmod.BagError) as exc:
-        print(f'{prog}: error: {exc}', file=sys.stderr, flush=True)
-        status = 2
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        if node is not None and node.published:
-            print(f'replayed {node.published} messages ({node.loops} complete pass(es)) in '
-                  f'{time.monotonic() - t_start:.3f} s', flush=True)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return status
+    factory = functools.partial(ReplayNode, parameter_overrides=_overrides(opts))
+    return run_node(prog, factory, args, until=lambda node: node.finished)
 
 
 if __name__ == '__main__':

@@ -199,7 +199,7 @@ def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float, change
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
-    from ..nodes.recorder import use_fastdds_profile
+    from ..nodes.fastdds import use_fastdds_profile
 
     saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
                                             'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS',
