@@ -7,6 +7,7 @@ import pytest
 import yaml
 
 from flexsat_ros import params
+from flexsat_ros.interface import NODES as ALL_NODES
 from flexsat_ros.params import BY_NAME, NODES, TABLE, ParameterError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -17,7 +18,7 @@ def test_table_is_consistent():
     assert len(names) == len(set(names))
     assert set(BY_NAME) == set(names)
     for p in TABLE:
-        assert p.node in NODES
+        assert p.node in ALL_NODES
         assert p.kind in ('float', 'int', 'bool', 'str', 'float[3]')
         assert p.check(p.default) == p.default, p.name
         assert p.description and p.unit and p.symbol
@@ -30,7 +31,10 @@ def test_defaults_are_copies():
     d['Gamma'][0] = 99.0
     assert params.defaults()['Gamma'][0] == 0.02
     assert set(params.defaults('controller')) == {p.name for p in TABLE if p.node == 'controller'}
-    assert set(params.defaults()) == set(BY_NAME)
+    assert set(params.defaults()) == {p.name for p in TABLE if p.node in NODES}   # what `flexsat sim` runs
+    assert set(params.defaults('recorder')) == {p.name for p in TABLE if p.node == 'recorder'}
+    with pytest.raises(ParameterError, match='recorder node'):
+        params.resolve(None, ['bag:=x'])
 
 
 def test_paper_values_are_the_defaults():
@@ -49,7 +53,8 @@ def test_paper_values_are_the_defaults():
 def test_round_trip_through_a_params_file(tmp_path):
     doc = {}
     for p in TABLE:
-        doc.setdefault(p.node, {'ros__parameters': {}})['ros__parameters'][p.name] = p.default
+        if p.node in NODES:
+            doc.setdefault(p.node, {'ros__parameters': {}})['ros__parameters'][p.name] = p.default
     path = tmp_path / 'all.yaml'
     path.write_text(yaml.safe_dump(doc))
     assert params.load_params_file(str(path)) == params.defaults()

@@ -14,7 +14,7 @@ import sys
 
 import pytest
 
-from flexsat_ros import bag_run
+from flexsat_ros.bag import run as bag_run
 from flexsat_ros.tools import cli
 from flexsat_ros.bag import BagWriter, read_bag
 from test_recorder import A1, REPO, shared_recording

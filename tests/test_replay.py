@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from flexsat_ros.bag import BagWriter, bag_info, read_bag
+from flexsat_ros.nodes.raw import leading_stamp_ns
 from test_recorder import LOOP, shared_recording
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -34,8 +35,10 @@ def recorded(ros_domain_id, tmp_path_factory):
 
 
 def replay_and_record(procs, tmp: Path, bag: Path, replay_args=(), record_topics=LOOP,
-                      name='again', wait=True, stop_after: float | None = None):
-    """Replay ``bag`` into a fresh recorder of ``record_topics``; return (bag2, replay output)."""
+                      name='again', wait=True, stop_after: float | None = None, lossless=True):
+    """Replay ``bag`` into a fresh recorder of ``record_topics``; return (bag2, replay output).
+
+    ``lossless``: the recorder must have lost nothing (exit 0); else it may say it lost some (exit 1)."""
     out = tmp / name
     rec = procs.start_node('recorder', ['--bag', str(out), '--topics', *record_topics],
                            name=f'recorder_{name}')
@@ -46,12 +49,13 @@ def replay_and_record(procs, tmp: Path, bag: Path, replay_args=(), record_topics
     if stop_after is None:
         assert rp.wait(60) == 0, rp.output()
     else:
+        assert rp.wait_for_output('replaying', 30), rp.output()   # started: the signal finds its handler
         time.sleep(stop_after)
         assert rp.running, rp.output()
         rp.stop()
         assert rp.returncode == 0, rp.output()
     rec.stop()
-    assert rec.returncode == 0, rec.output()
+    assert rec.returncode in ((0,) if lossless else (0, 1)), rec.output()
     return out, rp.output()
 
 
@@ -70,7 +74,7 @@ def timing_errors(a, b):
     errors = []
     for topic in a:
         for x, y in zip(a[topic], b[topic]):
-            assert x.data == y.data and x.publish_time_ns == y.publish_time_ns
+            assert x.data == y.data
             errors.append(((y.log_time_ns - t0b) - (x.log_time_ns - t0a)) * 1e-9)
     return np.abs(np.array(errors) - np.median(errors))
 
@@ -107,6 +111,20 @@ def test_rate_factor_scales_the_timing(recorded, procs, tmp_path):
     assert abs(ratio - 0.25) < 0.02 + TIMING_MAX_S / ((x[-1] - x[0]) * 1e-9)
 
 
+def test_sim_time_pacing_plays_a_lockstep_bag_at_simulated_speed(recorded, procs, tmp_path):
+    """The lockstep run flew 3 s of sim time in well under that; paced by sim time at rate 2 its
+    replay takes 1.5 s."""
+    again, output = replay_and_record(procs, tmp_path, recorded.bag,
+                                      ['--topics', '/flexsat/truth', '--sim-time', '--rate', '2'],
+                                      record_topics=['/flexsat/truth'])
+    x = [leading_stamp_ns(m.data) for m in read_bag(recorded.bag, ['/flexsat/truth'])]
+    y = [m.log_time_ns for m in read_bag(again)]
+    assert len(x) == len(y) and 'of sim time' in output
+    sim_span, wall_span = (x[-1] - x[0]) * 1e-9, (y[-1] - y[0]) * 1e-9
+    assert sim_span == pytest.approx(3.0)
+    assert abs(wall_span - sim_span / 2) < 0.02 + TIMING_MAX_S, (wall_span, sim_span)
+
+
 def test_fast_replay_delivers_everything_in_order(recorded, procs, tmp_path):
     again, output = replay_and_record(procs, tmp_path, recorded.bag, ['--fast', '--topics', *LOOP])
     a, b = by_topic(recorded.bag, LOOP), by_topic(again)
@@ -127,8 +145,8 @@ def test_clock_from_the_recorded_stamps(recorded, procs, tmp_path):
                                  ['--fast', '--clock', '--topics', *topics, '/clock'],
                                  record_topics=[*topics, '/clock'])
     b = by_topic(again)
-    stamps = sorted({m.publish_time_ns for m in read_bag(recorded.bag, topics)})
-    clock = [m.publish_time_ns for m in b['/clock']]
+    stamps = sorted({leading_stamp_ns(m.data) for m in read_bag(recorded.bag, topics)})
+    clock = [leading_stamp_ns(m.data) for m in b['/clock']]
     assert clock == stamps               # one tick per new stamp, increasing, none replayed
     assert len(b['/flexsat/truth']) == len(list(read_bag(recorded.bag, ['/flexsat/truth'])))
 
@@ -153,7 +171,8 @@ def test_loop_repeats_until_interrupted(recorded, procs, tmp_path):
     n = len(list(read_bag(recorded.bag, ['/flexsat/torque'])))
     again, output = replay_and_record(procs, tmp_path, recorded.bag,
                                       ['--fast', '--loop', '--topics', '/flexsat/torque'],
-                                      record_topics=['/flexsat/torque'], stop_after=2.5)
+                                      record_topics=['/flexsat/torque'], stop_after=2.5,
+                                      lossless=False)   # fast and endless: the recorder may fall behind
     assert bag_info(again).topics['/flexsat/torque'].message_count >= 2 * n
     assert 'looping' in output and 'complete pass(es)' in output
 
