@@ -11,13 +11,18 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 
 import pytest
+import yaml
 
+from flexsat_ros import interface as m
+from flexsat_ros import params
+from flexsat_ros.bag import BagWriter, read_bag
 from flexsat_ros.bag import run as bag_run
 from flexsat_ros.tools import cli
-from flexsat_ros.bag import BagWriter, read_bag
-from test_recorder import A1, REPO, shared_recording
+from rosclient import ros  # noqa: F401  (fixture)
+from test_recorder import A1, REPO, shared_recording, write_run_params
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -150,3 +155,69 @@ def test_report_errors(recorded, tmp_path, capsys):
     assert cli.main(['report', str(only_clock)]) == 2
     err = capsys.readouterr().err
     assert 'no flexsat/truth topic in the bag (has: /clock)' in err and len(err.splitlines()) == 1
+
+
+# --- runs the live controller changed, and runs cut short -------------------------------------------
+def fly(procs, tmp_path, name: str, duration: float, during=None, recorder_args=()):
+    """A lockstep A1 run recorded; ``during(recorder)`` runs while the plant flies (if it returns True,
+    the run is stopped there). Returns the bag."""
+    values = params.resolve(A1, [f'duration:={duration}'])
+    rp = write_run_params(tmp_path / f'{name}.yaml', values)
+    bag = tmp_path / name
+    rec = procs.start_node('recorder', ['--bag', str(bag), '--case', 'A1', *recorder_args,
+                                        '--ros-args', '-p', f'run_params_file:={rp}'], name=f'rec_{name}')
+    assert rec.wait_for_output('recording', 30), rec.output()
+    args = ['--ros-args', '--params-file', str(rp)]
+    procs.start_node('controller', args, name=f'ctl_{name}')
+    procs.start_node('reference', args, name=f'ref_{name}')
+    plant = procs.start_node('plant', [*args, '-p', 'min_subscribers:=2'], name=f'plant_{name}')
+    if not (during is not None and during(rec)):
+        assert plant.wait(120) == 0, plant.output()
+    procs.stop()
+    return bag
+
+
+def test_regress_applies_two_live_gain_changes_at_their_samples(procs, ros, tmp_path, ros_environ):
+    """gamma and lam set on the live controller mid-run: the recorded /parameter_events put them at the
+    samples where the controller took them, and regress reproduces every torque exactly."""
+    from rosgraph_msgs.msg import Clock
+    clock = ros.subscribe(Clock, '/clock')
+
+    def change_gains(_rec):
+        for at, name, value in ((1.0, 'gamma', 0.03), (2.0, 'lam', 80.0)):
+            ros.wait_for(lambda: clock.snapshot() and m.to_ns(clock.snapshot()[-1].clock) >= at * 1e9,
+                         60, f'sim time {at} s')
+            assert ros.set('controller', name, value).successful
+    bag = fly(procs, tmp_path, 'live', 4.0, change_gains)
+    r = flexsat(ros_environ, 'regress', bag, '--json')
+    out = json.loads(r.stdout)
+    print(out)
+    assert r.returncode == 0 and out['parameter_changes'] == 2 and out['max_abs_deviation'] == 0.0
+    assert out['samples'] == 400 and not out['partial']
+
+
+def test_interrupted_run_is_partial(procs, tmp_path, ros_environ):
+    """The recorder stopped (SIGINT) while the plant flies: the bag is finished but partial; report says
+    why, regress refuses it (exit 4) unless told to accept it."""
+    def stop_early(rec):
+        meta = tmp_path / 'cut' / 'metadata.yaml'
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if meta.exists() and (yaml.safe_load(meta.read_text())['rosbag2_bagfile_information']
+                                  ['message_count'] > 300):
+                break
+            time.sleep(0.02)
+        rec.stop()
+        assert rec.returncode == 0, rec.output()
+        assert 'run partial: stopped before the plant finished' in rec.output()
+        return True
+    bag = fly(procs, tmp_path, 'cut', 20.0, stop_early, recorder_args=['--flush-period', '0.05'])
+    r = flexsat(ros_environ, 'report', bag, '--json')
+    out = json.loads(r.stdout)
+    assert r.returncode == 0 and out['finalized'] and out['partial'] and not out['complete']
+    assert not out['healthy'] and any('plant did not finish' in x for x in out['reasons']), out['reasons']
+    r = flexsat(ros_environ, 'regress', bag)
+    assert r.returncode == 4 and 'is partial' in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = flexsat(ros_environ, 'regress', bag, '--accept-partial', '--json')
+    out = json.loads(r.stdout)
+    assert r.returncode == 0 and out['partial'] and out['max_abs_deviation'] == 0.0, r.stderr

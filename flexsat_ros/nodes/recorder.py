@@ -63,7 +63,7 @@ GATE_SETTLE = 0.5
 LATCHED = (m.RUN.name, '/rosout')   # publishers keep what they sent for late joiners: take it
 DRAIN_BATCH = 1000   # messages a callback takes from its subscription before yielding
 BATCH_PAUSE = 0.002  # s a callback pauses after a burst, so the next pass takes many at once
-DRAIN_IDLE = 0.2     # s without a new message that ends the drain after a stop signal
+DRAIN_IDLE = 0.2     # s after a stop signal: messages received until then are recorded
 DRAIN_MAX = 20.0     # s at most spent draining
 
 
@@ -221,8 +221,9 @@ class RecorderNode(Node):
                 self._on_diagnostics(data)
         return record
 
-    def take(self, topic: str, cls, record) -> int:
-        """Record what waits on the subscription (at most DRAIN_BATCH); how many there were."""
+    def take(self, topic: str, cls, record, until_ns: int | None = None) -> int:
+        """Record what waits on the subscription (at most DRAIN_BATCH; with ``until_ns``, up to the first
+        message received after it); how many there were."""
         handle = self.subs[topic].handle
         for n in range(DRAIN_BATCH):
             with handle:
@@ -230,6 +231,8 @@ class RecorderNode(Node):
             if taken is None:
                 return n
             record(*taken)
+            if until_ns is not None and (taken[1].get('received_timestamp') or 0) > until_ns:
+                return -1 - n
         return DRAIN_BATCH
 
     def _on_diagnostics(self, data: bytes) -> None:
@@ -300,13 +303,21 @@ class RecorderNode(Node):
         return {'complete': not reasons, 'partial': self.plant.get('done') != 'True', 'reasons': reasons}
 
     def on_exit(self, interrupted: bool = False) -> None:
-        """Drain what the middleware holds, finish the bag, print the summary."""
+        """Drain what the middleware received until DRAIN_IDLE after the stop, finish the bag, print the
+        summary. A run still flying keeps sending: what arrives later is not waited for."""
+        cutoff = time.time_ns() + int(DRAIN_IDLE * 1e9)
         deadline = time.monotonic() + DRAIN_MAX
-        idle_since = time.monotonic()
-        while time.monotonic() < deadline and time.monotonic() - idle_since < DRAIN_IDLE and not self.failed:
-            if sum(self.take(t, *self._records[t]) for t in list(self._records)):
-                idle_since = time.monotonic()
-            else:
+        open_topics = set(self._records)
+        while open_topics and not self.failed and time.monotonic() < deadline:
+            taken = 0
+            for topic in list(open_topics):
+                n = self.take(topic, *self._records[topic], until_ns=cutoff)
+                if n < 0:
+                    open_topics.discard(topic)
+                taken += abs(n)
+            if not taken:
+                if time.time_ns() > cutoff:
+                    break
                 time.sleep(0.01)
         self.finalize()
         print(self.summary(), flush=True)
