@@ -81,12 +81,15 @@ def role_publisher(a) -> int:
 
 
 def one_rate(env, work: Path, rate: float, seconds: float, depth: int) -> dict:
-    from flexsat_ros.bag import bag_info
+    import yaml
+
+    from flexsat_ros.bag import BagReader
+    from flexsat_ros.interface import BAG_LOSS
     bag = work / f'bag_{rate:g}_{depth}'
     count = max(1, int(rate * seconds))
     with ProcessSet(env=env, log_dir=work / 'logs', stop_timeout=10.0) as procs:
         rec = procs.start(node_command('recorder', ['--ros-args', '-p', f'bag:={bag}',
-                                                    '-p', f"topics:=['{TOPIC}']"]),
+                                                    '-p', f'topics:={TOPIC}']),
                           name='recorder', cwd=str(c.REPO))
         if not rec.wait_for_output('recording', 60):
             raise RuntimeError(f'recorder did not start:\n{rec.output()[-2000:]}')
@@ -109,15 +112,19 @@ def one_rate(env, work: Path, rate: float, seconds: float, depth: int) -> dict:
         drain = time.monotonic() - t0
         rec.stop()          # SIGINT: drain, finalize the bag
         procs.stop()
-    info = bag_info(str(bag))
+    with BagReader(bag) as reader:
+        info = reader.info()
+        loss = yaml.safe_load(reader.custom_data.get(BAG_LOSS) or '{}')
     got = sum(ti.message_count for t, ti in info.topics.items() if t.endswith(TOPIC))
+    says = sum(v['lost'] for t, v in loss.items() if t.endswith(TOPIC))   # the recorder's own count
     shutil.rmtree(bag, ignore_errors=True)
     rcpu = cpu['recorder']['cpu_s'] if cpu.get('recorder') else None
     return {'rate': rate, 'depth': depth, 'sent': res['sent'], 'recorded': got, 'lost': res['sent'] - got,
             'achieved_rate': res['achieved_rate'], 'acked': res['acked'], 'publish_us': res['publish_us'],
             'recorder_cpu_pct': (100 * rcpu / t_pub) if rcpu is not None else None,
             'recorder_us_per_msg': (1e6 * rcpu / res['sent']) if rcpu is not None else None,
-            'bag_complete': info.complete, 'foreign_cores': foreign, 'idle_after_s': drain}
+            'bag_complete': info.complete, 'foreign_cores': foreign, 'idle_after_s': drain,
+            'recorder_counted_lost': says}
 
 
 def _wait_until_idle(pid: int, max_wait: float = 30.0) -> None:

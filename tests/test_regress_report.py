@@ -177,7 +177,7 @@ def fly(procs, tmp_path, name: str, duration: float, during=None, recorder_args=
     return bag
 
 
-def test_regress_applies_two_live_gain_changes_at_their_samples(procs, ros, tmp_path, ros_environ):
+def test_regress_applies_two_live_gain_changes_at_their_samples(procs, ros, tmp_path, capsys):
     """gamma and lam set on the live controller mid-run: the recorded /parameter_events put them at the
     samples where the controller took them, and regress reproduces every torque exactly."""
     from rosgraph_msgs.msg import Clock
@@ -189,14 +189,15 @@ def test_regress_applies_two_live_gain_changes_at_their_samples(procs, ros, tmp_
                          60, f'sim time {at} s')
             assert ros.set('controller', name, value).successful
     bag = fly(procs, tmp_path, 'live', 4.0, change_gains)
-    r = flexsat(ros_environ, 'regress', bag, '--json')
-    out = json.loads(r.stdout)
+    capsys.readouterr()
+    assert cli.main(['regress', str(bag), '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
     print(out)
-    assert r.returncode == 0 and out['parameter_changes'] == 2 and out['max_abs_deviation'] == 0.0
+    assert out['parameter_changes'] == 2 and out['max_abs_deviation'] == 0.0
     assert out['samples'] == 400 and not out['partial']
 
 
-def test_interrupted_run_is_partial(procs, tmp_path, ros_environ):
+def test_interrupted_run_is_partial(procs, tmp_path, capsys):
     """The recorder stopped (SIGINT) while the plant flies: the bag is finished but partial; report says
     why, regress refuses it (exit 4) unless told to accept it."""
     def stop_early(rec):
@@ -212,12 +213,14 @@ def test_interrupted_run_is_partial(procs, tmp_path, ros_environ):
         assert 'run partial: stopped before the plant finished' in rec.output()
         return True
     bag = fly(procs, tmp_path, 'cut', 20.0, stop_early, recorder_args=['--flush-period', '0.05'])
-    r = flexsat(ros_environ, 'report', bag, '--json')
-    out = json.loads(r.stdout)
-    assert r.returncode == 0 and out['finalized'] and out['partial'] and not out['complete']
+    capsys.readouterr()
+    assert cli.main(['report', str(bag), '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out['finalized'] and out['partial'] and not out['complete']
     assert not out['healthy'] and any('plant did not finish' in x for x in out['reasons']), out['reasons']
-    r = flexsat(ros_environ, 'regress', bag)
-    assert r.returncode == 4 and 'is partial' in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    r = flexsat(ros_environ, 'regress', bag, '--accept-partial', '--json')
-    out = json.loads(r.stdout)
-    assert r.returncode == 0 and out['partial'] and out['max_abs_deviation'] == 0.0, r.stderr
+    assert cli.main(['regress', str(bag)]) == 4
+    err = capsys.readouterr().err
+    assert 'is partial' in err and len(err.strip().splitlines()) == 1
+    assert cli.main(['regress', str(bag), '--accept-partial', '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out['partial'] and out['max_abs_deviation'] == 0.0

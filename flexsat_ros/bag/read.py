@@ -16,7 +16,7 @@ from typing import Iterable, Iterator, NamedTuple
 
 import yaml
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
+from mcap.exceptions import InvalidMagic, McapError
 from mcap.reader import SeekingReader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
@@ -80,6 +80,9 @@ class _File:
         except BagError:
             self.f.close()
             raise
+        except InvalidMagic:
+            self.f.close()
+            raise BagError(f'{path} is not an MCAP file (bad magic)') from None
         except _BAD_BYTES as e:
             self.f.close()
             raise BagError(f'{path} is corrupt: {e}') from None
