@@ -30,6 +30,7 @@ import shutil
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -189,18 +190,10 @@ def regress(bag_dir, params_file: str | None = None, assignments=(), *,
                          sum(len(c) for c in changes.values()))
 
 
-def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float, changes: dict):
-    """Lockstep: publish reference, clock, measurement of t_k; wait for the torque of t_k."""
-    import rclpy
-    from geometry_msgs.msg import Vector3Stamped, WrenchStamped
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rcl_interfaces.srv import SetParameters
-    from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import JointState
-
+@contextmanager
+def _ros_environment(domain_id: int):
+    """This process's environment set to the regress domain (localhost discovery), restored after."""
     from ..nodes.fastdds import use_fastdds_profile
-
     saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
                                             'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS',
                                             'FASTRTPS_DEFAULT_PROFILES_FILE')}
@@ -208,83 +201,116 @@ def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float, change
     for k in ('ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS'):
         os.environ.pop(k, None)
     use_fastdds_profile()   # announce every 0.2 s: the controller hears us at once
-    ctx = Context()
-    rclpy.init(context=ctx, args=[], domain_id=domain_id)
-    node = executor = None
     try:
-        node = rclpy.create_node('flexsat_regress', context=ctx, enable_rosout=False,
-                                 start_parameter_services=False)
-        pub_meas = node.create_publisher(JointState, m.MEASUREMENT.name, LOOP_QOS)
-        pub_ref = node.create_publisher(Vector3Stamped, m.REFERENCE.name, LOOP_QOS)
-        pub_clock = node.create_publisher(Clock, m.CLOCK.name, LOOP_QOS)
-        answers: dict[int, float] = {}
-
-        def on_torque(msg):
-            answers.setdefault(m.to_ns(msg.header.stamp), msg.wrench.torque.z)
-        sub = node.create_subscription(WrenchStamped, m.TORQUE.name, on_torque, LOOP_QOS)
-        setter = node.create_client(SetParameters, '/controller/set_parameters')
-        executor = SingleThreadedExecutor(context=ctx)
-        executor.add_node(node)
-
-        def alive():
-            if not ctl.running:
-                raise RegressError(f'controller exited with status {ctl.returncode}: '
-                                   f'{_tail(ctl.output())}')
-
-        deadline = time.monotonic() + START_TIMEOUT
-        while not (pub_meas.get_subscription_count() and pub_ref.get_subscription_count()
-                   and sub.get_publisher_count() and (not changes or setter.service_is_ready())):
-            alive()
-            if time.monotonic() > deadline:
-                raise RegressError(f'controller did not come up within {START_TIMEOUT:g} s: '
-                                   f'{_tail(ctl.output())}')
-            executor.spin_once(timeout_sec=0.05)
-
-        clock = Clock()
-        u: list[float] = []
-        resends = 0
-        t0 = time.monotonic()
-
-        def send(t):
-            pub_ref.publish(ref[t])
-            m.set_stamp(clock.clock, t)
-            pub_clock.publish(clock)
-            pub_meas.publish(meas[t])
-
-        for t in stamps:
-            if t in changes:
-                _set(executor, setter, changes[t], t, answer_timeout)
-            send(t)
-            first = last = time.monotonic()
-            while t not in answers:
-                executor.spin_once(timeout_sec=0.05)
-                if t in answers:
-                    break
-                now = time.monotonic()
-                if now - first > answer_timeout:
-                    alive()
-                    raise RegressError(f'controller gave no torque for t = {t * 1e-9:.6f} s within '
-                                       f'{answer_timeout:g} s ({len(u)} samples answered)')
-                if now - last > RESEND_PERIOD:
-                    alive()
-                    send(t)
-                    resends += 1
-                    last = now
-            u.append(answers.pop(t))
-            for stale in [s for s in answers if s <= t]:   # answers to resends
-                del answers[stale]
-        return u, resends, time.monotonic() - t0
+        yield
     finally:
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+class _Driver:
+    """Our side of the lockstep: publish reference, clock, measurement of t_k; collect torques."""
+
+    def __init__(self, ctx, ctl, meas, ref):
+        import rclpy
+        from geometry_msgs.msg import Vector3Stamped, WrenchStamped
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.executors import SingleThreadedExecutor
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import JointState
+
+        self.ctl, self.meas, self.ref = ctl, meas, ref
+        self.node = rclpy.create_node('flexsat_regress', context=ctx, enable_rosout=False,
+                                      start_parameter_services=False)
+        self.pub_meas = self.node.create_publisher(JointState, m.MEASUREMENT.name, LOOP_QOS)
+        self.pub_ref = self.node.create_publisher(Vector3Stamped, m.REFERENCE.name, LOOP_QOS)
+        self.pub_clock = self.node.create_publisher(Clock, m.CLOCK.name, LOOP_QOS)
+        self.answers: dict[int, float] = {}
+        self.sub = self.node.create_subscription(WrenchStamped, m.TORQUE.name, self._on_torque, LOOP_QOS)
+        self.setter = self.node.create_client(SetParameters, '/controller/set_parameters')
+        self.executor = SingleThreadedExecutor(context=ctx)
+        self.executor.add_node(self.node)
+        self.clock = Clock()
+        self.resends = 0
+
+    def _on_torque(self, msg):
+        self.answers.setdefault(m.to_ns(msg.header.stamp), msg.wrench.torque.z)
+
+    def alive(self):
+        if not self.ctl.running:
+            raise RegressError(f'controller exited with status {self.ctl.returncode}: '
+                               f'{_tail(self.ctl.output())}')
+
+    def wait_ready(self, need_setter: bool) -> None:
+        deadline = time.monotonic() + START_TIMEOUT
+        while not (self.pub_meas.get_subscription_count() and self.pub_ref.get_subscription_count()
+                   and self.sub.get_publisher_count() and (not need_setter or self.setter.service_is_ready())):
+            self.alive()
+            if time.monotonic() > deadline:
+                raise RegressError(f'controller did not come up within {START_TIMEOUT:g} s: '
+                                   f'{_tail(self.ctl.output())}')
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def send(self, t: int) -> None:
+        self.pub_ref.publish(self.ref[t])
+        m.set_stamp(self.clock.clock, t)
+        self.pub_clock.publish(self.clock)
+        self.pub_meas.publish(self.meas[t])
+
+    def answer(self, t: int, timeout: float, answered: int) -> float:
+        """Send sample t (again every RESEND_PERIOD) until its torque comes; the torque."""
+        self.send(t)
+        first = last = time.monotonic()
+        while t not in self.answers:
+            self.executor.spin_once(timeout_sec=0.05)
+            now = time.monotonic()
+            if t in self.answers:
+                break
+            if now - first > timeout:
+                self.alive()
+                raise RegressError(f'controller gave no torque for t = {t * 1e-9:.6f} s within '
+                                   f'{timeout:g} s ({answered} samples answered)')
+            if now - last > RESEND_PERIOD:
+                self.alive()
+                self.send(t)
+                self.resends += 1
+                last = now
+        u = self.answers.pop(t)
+        for stale in [s for s in self.answers if s <= t]:   # answers to resends
+            del self.answers[stale]
+        return u
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float, changes: dict):
+    """Lockstep over the recorded samples, the recorded parameter changes set before theirs."""
+    import rclpy
+    from rclpy.context import Context
+
+    with _ros_environment(domain_id):
+        ctx = Context()
+        rclpy.init(context=ctx, args=[], domain_id=domain_id)
+        driver = None
+        try:
+            driver = _Driver(ctx, ctl, meas, ref)
+            driver.wait_ready(bool(changes))
+            t0 = time.monotonic()
+            u: list[float] = []
+            for t in stamps:
+                if t in changes:
+                    _set(driver.executor, driver.setter, changes[t], t, answer_timeout)
+                u.append(driver.answer(t, answer_timeout, len(u)))
+            return u, driver.resends, time.monotonic() - t0
+        finally:
+            if driver is not None:
+                driver.close()
+            rclpy.try_shutdown(context=ctx)
 
 
 def _set(executor, client, parameters: list, t: int, timeout: float) -> None:
