@@ -133,7 +133,7 @@ class RecordedRun:
 
     def verdict(self) -> dict:
         """complete, healthy, partial, reasons and per-topic loss (see :func:`verdict`)."""
-        return verdict(self.streams, samples=len(self.trajectory.u), values=self.values,
+        return verdict(self.streams, last_s=float(self.trajectory.t[-1]), values=self.values,
                        run_params_found=self.run_params_found)
 
 
@@ -208,11 +208,11 @@ def _yaml(custom: dict, key: str) -> dict:
     return doc if isinstance(doc, dict) else {}
 
 
-def verdict(s: Streams, *, samples: int, values: dict, run_params_found: bool) -> dict:
+def verdict(s: Streams, *, last_s: float, values: dict, run_params_found: bool) -> dict:
     """Whether the bag holds the whole run, losslessly, of a plant that ended well.
 
     partial: a file unfinished, the recorder's own verdict partial, no final plant status saying done,
-    or fewer samples than the run's duration needs. complete: not partial and no topic lost a message.
+    or the recording ends (last sample at ``last_s``) before the run's duration. complete: not partial and no topic lost a message.
     healthy: complete and the plant's final status level OK. ``reasons`` says why not, one line each.
     """
     reasons: list[str] = []
@@ -234,11 +234,9 @@ def verdict(s: Streams, *, samples: int, values: dict, run_params_found: bool) -
                        f'{plant.get("sim_time", "?")} s')
     if not s.events['run']:
         reasons.append(f'no run start on {m.RUN.name}')
-    if run_params_found:
-        K = int(round(values['duration'] * values['rate_hz']))
-        if samples < K:
-            partial = True
-            reasons.append(f'{samples} of {K} samples recorded')
+    if run_params_found and last_s < values['duration'] - 0.5 / values['rate_hz']:
+        partial = True
+        reasons.append(f'the recording ends at t = {last_s:g} s of the run\'s {values["duration"]:g} s')
     loss = _yaml(s.custom, m.BAG_LOSS)
     lossy = {t: v for t, v in loss.items() if isinstance(v, dict) and (v.get('lost') or 0) > 0}
     reasons += [f'{t}: {v["lost"]} of {v.get("published", "?")} published messages not recorded'

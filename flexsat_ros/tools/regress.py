@@ -159,7 +159,8 @@ def regress(bag_dir, params_file: str | None = None, assignments=(), *,
     s, stamps = _load_inputs(bag_dir)
     meas, ref, torque = s.samples['measurement'], s.samples['reference'], s.samples['torque']
     bag_values, found = bag_run.run_parameters(s.custom)
-    verdict = bag_run.verdict(s, samples=len(stamps), values=bag_values, run_params_found=found)
+    verdict = bag_run.verdict(s, last_s=stamps[-1] * 1e-9 + 1.0 / bag_values['rate_hz'], values=bag_values,
+                              run_params_found=found)
     if verdict['partial'] and not accept_partial:
         raise PartialBagError(f'{bag_dir} is partial: {"; ".join(verdict["reasons"])} '
                               '(--accept-partial regresses the samples it holds)')
