@@ -134,6 +134,18 @@ def missing_samples(run: RunRecord) -> dict:
     return {t: (len(stamps[t]), n) for t, n in expected.items() if len(stamps[t]) != n}
 
 
+def flip_chunk_byte(bag: Path) -> None:
+    """Flip one byte in the middle of the first chunk's compressed data (message indexes and the
+    summary's repeated records are not what a reader depends on; a chunk is)."""
+    from mcap.reader import SeekingReader
+    f = next(bag.glob('*.mcap'))
+    with open(f, 'rb') as fh:
+        chunk = SeekingReader(fh).get_summary().chunk_indexes[0]
+    data = bytearray(f.read_bytes())
+    data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0xFF
+    f.write_bytes(bytes(data))
+
+
 _SHARED: dict = {}
 
 
@@ -441,3 +453,38 @@ def test_sequence_gaps_are_losses():
         two.add(seq, publishers=2)
     assert two.stats() == {'published': 9, 'recorded': 7, 'lost': 2, 'publishers': 2,
                            'before_subscribed': 3}
+
+
+LATCHED_RUN = '''
+import time, rclpy
+from std_msgs.msg import Header
+from flexsat_ros import interface as m
+from flexsat_ros.nodes.qos import LATCHED_QOS
+rclpy.init()
+node = rclpy.create_node('run_start')
+pub = node.create_publisher(Header, m.RUN.name, LATCHED_QOS)
+pub.publish(Header(frame_id='run-42'))
+print('sent', flush=True)
+while rclpy.ok():
+    time.sleep(0.1)
+'''
+
+
+def test_a_late_recorder_gets_the_latched_run_start(procs, tmp_path):
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Header
+    pub = procs.start([sys.executable, '-c', LATCHED_RUN], name='run_start')
+    assert pub.wait_for_output('sent', 30), pub.output()
+    bag = tmp_path / 'late'
+    rec = procs.start_node('recorder', ['--bag', str(bag), '--topics', '/flexsat/run', '--flush-period', '0.1'])
+    assert rec.wait_for_output('recording', 30), rec.output()
+    deadline = time.monotonic() + 20
+    while _count(bag) < 1 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    rec.stop()
+    (msg,) = list(read_bag(bag, ['/flexsat/run']))
+    assert deserialize_message(msg.data, Header).frame_id == 'run-42'
+
+
+def _count(bag: Path) -> int:
+    return int(bag_metadata.read(bag).get('message_count') or 0)

@@ -22,7 +22,7 @@ from flexsat_ros.bag import BagWriter, read_bag
 from flexsat_ros.bag import run as bag_run
 from flexsat_ros.tools import cli
 from rosclient import ros  # noqa: F401  (fixture)
-from test_recorder import A1, REPO, shared_recording, write_run_params
+from test_recorder import flip_chunk_byte, A1, REPO, shared_recording, write_run_params
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -87,10 +87,7 @@ def test_regress_errors(recorded, ros_environ, tmp_path):
     assert 'bag directory not found' in line
     bad = tmp_path / 'bad'        # a flipped byte inside the compressed chunk
     shutil.copytree(recorded.bag, bad)
-    f = next(bad.glob('*.mcap'))
-    data = bytearray(f.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    f.write_bytes(bytes(data))
+    flip_chunk_byte(bad)
     assert 'corrupt' in one_error_line(flexsat(ros_environ, 'regress', bad), 'regress')
     no_loop = tmp_path / 'no_loop'
     with BagWriter(no_loop) as w:

@@ -21,7 +21,7 @@ import pytest
 
 from flexsat_ros.bag import BagWriter, bag_info, read_bag
 from flexsat_ros.nodes.raw import leading_stamp_ns
-from test_recorder import LOOP, shared_recording
+from test_recorder import flip_chunk_byte, LOOP, shared_recording
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -202,10 +202,7 @@ def test_corrupt_bag(ros_environ, tmp_path, recorded):
     # A flipped byte inside a compressed chunk: caught before anything is published.
     flipped = tmp_path / 'flipped'
     shutil.copytree(recorded.bag, flipped)
-    f = next(flipped.glob('*.mcap'))
-    data = bytearray(f.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    f.write_bytes(bytes(data))
+    flip_chunk_byte(flipped)
     assert 'corrupt' in one_error_line(run_replay(ros_environ, flipped))
 
 

@@ -60,7 +60,7 @@ GATE_TOPICS = (m.REFERENCE.name, m.TORQUE.name, m.TRUTH.name, m.CONTROLLER_STATE
 #: s after the last gate topic matched before subscribing to the measurement: we see a writer before
 #: its node has necessarily seen our reader; that node hears of us within our announcement period.
 GATE_SETTLE = 0.5
-LATCHED = (m.RUN.name, '/rosout')   # publishers keep what they sent for late joiners: take it
+LATCHED = (m.RUN.name, m.ROSOUT.name)   # publishers keep what they sent for late joiners: take it
 DRAIN_BATCH = 1000   # messages a callback takes from its subscription before yielding
 BATCH_PAUSE = 0.002  # s a callback pauses after a burst, so the next pass takes many at once
 DRAIN_IDLE = 0.2     # s after a stop signal: messages received until then are recorded
@@ -152,7 +152,7 @@ class RecorderNode(Node):
         self.types[name] = type_name_of(cls)
         self.loss.setdefault(name, Loss())
         qos = self.qos
-        if name in LATCHED or name == self.resolve_topic_name(m.RUN.name):
+        if name in {self.resolve_topic_name(t) for t in LATCHED}:
             qos = QoSProfile(history=qos.history, depth=qos.depth, reliability=qos.reliability,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         record = self._recorder(name)
