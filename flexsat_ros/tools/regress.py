@@ -91,6 +91,7 @@ class RegressResult:
     wall_time: float = 0.0
     partial: bool = False
     parameter_changes: int = 0      # recorded changes applied at their samples
+    reasons: list = field(default_factory=list)   # why the bag is not complete (flexsat report's)
 
     @property
     def deviation(self) -> np.ndarray:
@@ -188,7 +189,7 @@ def regress(bag_dir, params_file: str | None = None, assignments=(), *,
     u_rec = np.array([torque[t].wrench.torque.z for t in stamps])
     return RegressResult(bag_dir, len(stamps), np.array(stamps), u_rec, np.array(u), values,
                          overrides, found, resends, wall, verdict['partial'],
-                         sum(len(c) for c in changes.values()))
+                         sum(len(c) for c in changes.values()), verdict['reasons'])
 
 
 @contextmanager
@@ -385,13 +386,15 @@ def run(a) -> int:
             'u_at_max': float(r.u[k]), 'tolerance': a.tolerance, 'passed': passed,
             'overrides': r.overrides, 'run_params_found': r.run_params_found,
             'resends': r.resends, 'wall_time': r.wall_time, 'partial': r.partial,
-            'parameter_changes': r.parameter_changes}))
+            'parameter_changes': r.parameter_changes, 'bag_reasons': r.reasons}))
         return 0 if passed else 1
     source = 'from the bag' if r.run_params_found else 'defaults (no run parameters in the bag)'
     print(f'flexsat regress: {r.bag}: {r.samples} samples in {r.wall_time:.2f} s, controller '
           f'parameters {source}' + (f', overridden: {_fmt(r.overrides)}' if r.overrides else '')
           + (f', {r.parameter_changes} recorded change(s) applied' if r.parameter_changes else '')
           + (' (partial bag, accepted)' if r.partial else ''))
+    for reason in r.reasons:
+        print(f'  bag: {reason}')
     print(f'  max |u - u_recorded| = {r.max_abs:.3e} N m at t = {r.stamps[k] * 1e-9:.6g} s '
           f'(u = {r.u[k]:.10g}, recorded {r.u_recorded[k]:.10g})')
     print(f'  relative to max |u_recorded| = {r.scale:.6g} N m: {r.max_rel:.3e}')
