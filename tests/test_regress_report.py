@@ -155,7 +155,7 @@ def test_report_errors(recorded, tmp_path, capsys):
 
 
 # --- runs the live controller changed, and runs cut short -------------------------------------------
-def fly(procs, tmp_path, name: str, duration: float, during=None, recorder_args=()):
+def fly(procs, tmp_path, name: str, duration: float, during=None, recorder_args=(), subscribers=2):
     """A lockstep A1 run recorded; ``during(recorder)`` runs while the plant flies (if it returns True,
     the run is stopped there). Returns the bag."""
     values = params.resolve(A1, [f'duration:={duration}'])
@@ -167,7 +167,7 @@ def fly(procs, tmp_path, name: str, duration: float, during=None, recorder_args=
     args = ['--ros-args', '--params-file', str(rp)]
     procs.start_node('controller', args, name=f'ctl_{name}')
     procs.start_node('reference', args, name=f'ref_{name}')
-    plant = procs.start_node('plant', [*args, '-p', 'min_subscribers:=2'], name=f'plant_{name}')
+    plant = procs.start_node('plant', [*args, '-p', f'min_subscribers:={subscribers}'], name=f'plant_{name}')
     if not (during is not None and during(rec)):
         assert plant.wait(120) == 0, plant.output()
     procs.stop()
@@ -177,15 +177,15 @@ def fly(procs, tmp_path, name: str, duration: float, during=None, recorder_args=
 def test_regress_applies_two_live_gain_changes_at_their_samples(procs, ros, tmp_path, capsys):
     """gamma and lam set on the live controller mid-run: the recorded /parameter_events put them at the
     samples where the controller took them, and regress reproduces every torque exactly."""
-    from rosgraph_msgs.msg import Clock
-    clock = ros.subscribe(Clock, '/clock')
+    from sensor_msgs.msg import JointState
+    meas = ros.subscribe(JointState, '/flexsat/measurement')   # the plant waits for us too
 
     def change_gains(_rec):
         for at, name, value in ((1.0, 'gamma', 0.03), (2.0, 'lam', 80.0)):
-            ros.wait_for(lambda: clock.snapshot() and m.to_ns(clock.snapshot()[-1].clock) >= at * 1e9,
+            ros.wait_for(lambda: meas.snapshot() and m.to_ns(meas.snapshot()[-1].header.stamp) >= at * 1e9,
                          60, f'sim time {at} s')
             assert ros.set('controller', name, value).successful
-    bag = fly(procs, tmp_path, 'live', 4.0, change_gains)
+    bag = fly(procs, tmp_path, 'live', 4.0, change_gains, subscribers=3)
     capsys.readouterr()
     assert cli.main(['regress', str(bag), '--json']) == 0
     out = json.loads(capsys.readouterr().out)
