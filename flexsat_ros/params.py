@@ -19,7 +19,10 @@ import yaml
 
 from .interface import LOOP_NODES
 
-NODES = LOOP_NODES      # the nodes whose parameters the table holds (and the -p parser resolves)
+NODES = LOOP_NODES      # the loop nodes, each declaring its parameters from the table
+#: The nodes whose parameters make up a run's values (`flexsat sim`, `flexsat sil`, campaigns): the loop
+#: and the link between controller and plant; the recorder's and replay's are their own.
+RUN_NODES = (*LOOP_NODES, 'link')
 
 
 class ParameterError(ValueError):
@@ -199,14 +202,60 @@ TABLE: tuple[Param, ...] = (
     _p('link_duplicate', 'link', 'float', 0.0, '-', '-',
        'probability that a torque message is sent twice (the copy with its own jitter)', 0.0, 1.0),
     _p('link_seed', 'link', 'int', 0, '-', '-', 'seed of loss, jitter and duplication', 0, 2**31 - 1),
+    # recorder (all fixed at start)
+    _p('bag', 'recorder', 'str', '', '-', '-',
+       'bag directory to create (must not exist); empty: flexsat_<date>-<time> in the working directory'),
+    _p('topics', 'recorder', 'str', '', '-', '-',
+       'topics to record, space-separated, each "name" or "name:pkg/msg/Type"; empty: the run\'s'),
+    _p('compression', 'recorder', 'str', 'zstd', '-', '-', 'MCAP chunk compression',
+       choices=('zstd', 'lz4', 'none')),
+    _p('chunk_size', 'recorder', 'int', 768 * 1024, '-', 'B',
+       'uncompressed bytes of messages per chunk (rosbag2_storage_mcap default)', 1024, 1 << 30),
+    _p('max_bag_size', 'recorder', 'int', 0, '-', 'B', 'split: start a new file before this size; 0: no limit',
+       0, 1 << 62),
+    _p('max_bag_duration', 'recorder', 'float', 0.0, '-', 's',
+       'split: start a new file after this span of log time; 0: no limit', 0.0, 1e9),
+    _p('flush_period', 'recorder', 'float', 1.0, '-', 's',
+       'write the open chunk at least this often (what a SIGKILL can lose)', 0.01, 3600.0),
+    _p('qos_depth', 'recorder', 'int', 10000, '-', 'messages', 'history depth of each subscription',
+       1, 1_000_000),
+    _p('start_gate', 'recorder', 'bool', True, '-', '-',
+       'subscribe to the measurement only once every other recorded loop topic has a matched publisher '
+       '(so the lockstep plant cannot start before the recorder hears the whole loop)'),
+    _p('start_gate_timeout', 'recorder', 'float', 30.0, '-', 's', 'open the start gate anyway after this long',
+       0.0, 3600.0),
+    _p('run_params_file', 'recorder', 'str', '', '-', '-',
+       "ROS params YAML of the run's resolved parameters, embedded in the bag metadata"),
+    _p('run_case', 'recorder', 'str', '', '-', '-', 'case name (A1, ...) embedded in the bag metadata'),
+    # replay (all fixed at start)
+    _p('replay_bag', 'replay', 'str', '', '-', '-', 'bag directory to replay'),
+    _p('replay_topics', 'replay', 'str', '', '-', '-', 'topics to replay (bag names), space-separated; empty: all'),
+    _p('remap', 'replay', 'str', '', '-', '-',
+       'output renames, space-separated, each "from=to" (bag name to published name)'),
+    _p('rate', 'replay', 'float', 1.0, '-', '-', 'playback speed factor on the recorded timing', 1e-3, 1e6),
+    _p('pacing', 'replay', 'str', 'log', '-', '-',
+       'timing of the replay: log (receive) times, sim time (/clock or header stamps, so a lockstep bag '
+       'plays at simulated speed), or fast (as fast as subscribers acknowledge)',
+       choices=('log', 'sim', 'fast')),
+    _p('clock', 'replay', 'bool', False, '-', '-',
+       'publish /clock from the recorded header stamps instead of replaying the recorded /clock'),
+    _p('loop', 'replay', 'bool', False, '-', '-', 'repeat until interrupted'),
+    _p('start_offset', 'replay', 'float', 0.0, '-', 's', 'skip this much of the bag from its start', 0.0, 1e9),
+    _p('wait_for_subscribers', 'replay', 'int', 0, '-', '-',
+       'before starting, wait until every replayed topic has this many subscribers', 0, 1000),
+    _p('wait_timeout', 'replay', 'float', 10.0, '-', 's', 'longest wait for subscribers (then start anyway)',
+       0.0, 3600.0),
+    _p('delay', 'replay', 'float', 0.5, '-', 's', 'pause before the first message, after waiting for '
+       'subscribers: their side of the match may complete later than ours', 0.0, 3600.0),
 )
 
 BY_NAME: dict[str, Param] = {p.name: p for p in TABLE}
 
 
 def defaults(node: str | None = None) -> dict[str, Any]:
-    """Default values, of one node or of all."""
-    return {p.name: _copy(p.default) for p in TABLE if node is None or p.node == node}
+    """Default values, of one node or of a run (RUN_NODES)."""
+    return {p.name: _copy(p.default) for p in TABLE
+            if (p.node in RUN_NODES if node is None else p.node == node)}
 
 
 def _copy(v):
@@ -240,25 +289,47 @@ def load_params_file(path: str) -> dict[str, Any]:
     """
     try:
         with open(path) as f:
-            doc = yaml.safe_load(f)
+            text = f.read()
     except OSError as exc:
         raise ParameterError(f'params file {path}: {exc.strerror}') from None
+    except UnicodeDecodeError as exc:
+        raise ParameterError(f'params file {path}: byte {exc.start} is not UTF-8') from None
+    return parse_params_yaml(text, f'params file {path}')
+
+
+def parse_params_yaml(text: str, where: str, *, strict: bool = True) -> dict[str, Any]:
+    """The validated table values of a ROS 2 parameter YAML text; ``where`` starts each error.
+
+    ``strict``: an unknown name or a name under another node is an error; else (a bag recorded by
+    another version) both are ignored. A bad value of a known name is always an error.
+    """
+    try:
+        doc = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
-        where = f' at line {mark.line + 1}' if mark is not None else ''
+        at = f' at line {mark.line + 1}' if mark is not None else ''
         why = getattr(exc, 'problem', None) or ' '.join(str(exc).split())
-        raise ParameterError(f'params file {path}: not YAML{where} ({why})') from None
+        raise ParameterError(f'{where}: not YAML{at} ({why})') from None
     if not isinstance(doc, dict):
-        raise ParameterError(f'params file {path}: expected a mapping of node names')
+        raise ParameterError(f'{where}: expected a mapping of node names')
     out: dict[str, Any] = {}
     for key, body in doc.items():
         node = str(key).strip('/').rsplit('/', 1)[-1]
         if not isinstance(body, dict) or not isinstance(body.get('ros__parameters'), dict):
-            raise ParameterError(f'params file {path}: {key}: expected ros__parameters')
+            if strict:
+                raise ParameterError(f'{where}: {key}: expected ros__parameters')
+            continue
         for name, value in body['ros__parameters'].items():
-            value = check(name, value)
+            if name not in BY_NAME and not strict:
+                continue
+            try:
+                value = check(name, value)
+            except ParameterError as exc:
+                raise ParameterError(f'{where}: {exc}') from None
             if node not in ('**', BY_NAME[name].node):
-                raise ParameterError(f'{name}: belongs to node {BY_NAME[name].node}, found under {key}')
+                if strict:
+                    raise ParameterError(f'{name}: belongs to node {BY_NAME[name].node}, found under {key}')
+                continue
             out[name] = value
     return out
 
@@ -270,6 +341,8 @@ def resolve(params_file: str | None = None, assignments: list[str] = ()) -> dict
         values.update(load_params_file(params_file))
     for text in assignments:
         name, value = parse_assignment(text)
+        if BY_NAME[name].node not in RUN_NODES:
+            raise ParameterError(f'{name}: a parameter of the {BY_NAME[name].node} node, not of a run')
         values[name] = value
     return values
 

@@ -220,7 +220,7 @@ def test_launch_file_flies_a_recorded_run(colcon_install, procs, tmp_path):
                       name='launch', env=env, cwd=tmp_path)
     assert run.wait(timeout=120) == 0, run.output()
     assert 'run complete: cycles=100,' in run.output(), run.output()
-    from flexsat_ros import bag_run
+    from flexsat_ros.bag import run as bag_run
     recorded, values = bag_run.load(str(bag_dir))
     assert values['duration'] == 1.0 and values['clock_mode'] == 'lockstep'
     assert len(recorded.u) == 100

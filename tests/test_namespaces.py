@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flexsat_ros import bag, bag_run, interface, params
+from flexsat_ros import bag, interface, params
+from flexsat_ros.bag import run as bag_run
 from flexsat_ros.model.loop import simulate
 from flexsat_ros.tools import report
 from flexsat_ros.tools.sil import RECORDER_READY, node_arguments, params_yaml

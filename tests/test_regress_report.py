@@ -11,13 +11,18 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 
 import pytest
+import yaml
 
-from flexsat_ros import bag_run
-from flexsat_ros.tools import cli
+from flexsat_ros import interface as m
+from flexsat_ros import params
 from flexsat_ros.bag import BagWriter, read_bag
-from test_recorder import A1, REPO, shared_recording
+from flexsat_ros.bag import run as bag_run
+from flexsat_ros.tools import cli
+from rosclient import ros  # noqa: F401  (fixture)
+from test_recorder import flip_chunk_byte, A1, REPO, shared_recording, write_run_params
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -82,10 +87,7 @@ def test_regress_errors(recorded, ros_environ, tmp_path):
     assert 'bag directory not found' in line
     bad = tmp_path / 'bad'        # a flipped byte inside the compressed chunk
     shutil.copytree(recorded.bag, bad)
-    f = next(bad.glob('*.mcap'))
-    data = bytearray(f.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    f.write_bytes(bytes(data))
+    flip_chunk_byte(bad)
     assert 'corrupt' in one_error_line(flexsat(ros_environ, 'regress', bad), 'regress')
     no_loop = tmp_path / 'no_loop'
     with BagWriter(no_loop) as w:
@@ -150,3 +152,72 @@ def test_report_errors(recorded, tmp_path, capsys):
     assert cli.main(['report', str(only_clock)]) == 2
     err = capsys.readouterr().err
     assert 'no flexsat/truth topic in the bag (has: /clock)' in err and len(err.splitlines()) == 1
+
+
+# --- runs the live controller changed, and runs cut short -------------------------------------------
+def fly(procs, tmp_path, name: str, duration: float, during=None, recorder_args=(), subscribers=2):
+    """A lockstep A1 run recorded; ``during(recorder)`` runs while the plant flies (if it returns True,
+    the run is stopped there). Returns the bag."""
+    values = params.resolve(A1, [f'duration:={duration}'])
+    rp = write_run_params(tmp_path / f'{name}.yaml', values)
+    bag = tmp_path / name
+    rec = procs.start_node('recorder', ['--bag', str(bag), '--case', 'A1', *recorder_args,
+                                        '--ros-args', '-p', f'run_params_file:={rp}'], name=f'rec_{name}')
+    assert rec.wait_for_output('recording', 30), rec.output()
+    args = ['--ros-args', '--params-file', str(rp)]
+    procs.start_node('controller', args, name=f'ctl_{name}')
+    procs.start_node('reference', args, name=f'ref_{name}')
+    plant = procs.start_node('plant', [*args, '-p', f'min_subscribers:={subscribers}'], name=f'plant_{name}')
+    if not (during is not None and during(rec)):
+        assert plant.wait(120) == 0, plant.output()
+    procs.stop()
+    return bag
+
+
+def test_regress_applies_two_live_gain_changes_at_their_samples(procs, ros, tmp_path, capsys):
+    """gamma and lam set on the live controller mid-run: the recorded /parameter_events put them at the
+    samples where the controller took them, and regress reproduces every torque exactly."""
+    from sensor_msgs.msg import JointState
+    meas = ros.subscribe(JointState, '/flexsat/measurement')   # the plant waits for us too
+
+    def change_gains(_rec):
+        for at, name, value in ((1.0, 'gamma', 0.03), (2.0, 'lam', 80.0)):
+            ros.wait_for(lambda: meas.snapshot() and m.to_ns(meas.snapshot()[-1].header.stamp) >= at * 1e9,
+                         60, f'sim time {at} s')
+            assert ros.set('controller', name, value).successful
+    bag = fly(procs, tmp_path, 'live', 4.0, change_gains, subscribers=3)
+    capsys.readouterr()
+    assert cli.main(['regress', str(bag), '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    print(out)
+    assert out['parameter_changes'] == 2 and out['max_abs_deviation'] == 0.0
+    assert out['samples'] == 400 and not out['partial']
+
+
+def test_interrupted_run_is_partial(procs, tmp_path, capsys):
+    """The recorder stopped (SIGINT) while the plant flies: the bag is finished but partial; report says
+    why, regress refuses it (exit 4) unless told to accept it."""
+    def stop_early(rec):
+        meta = tmp_path / 'cut' / 'metadata.yaml'
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if meta.exists() and (yaml.safe_load(meta.read_text())['rosbag2_bagfile_information']
+                                  ['message_count'] > 300):
+                break
+            time.sleep(0.02)
+        rec.stop()
+        assert rec.returncode == 0, rec.output()
+        assert 'run partial: stopped before the plant finished' in rec.output()
+        return True
+    bag = fly(procs, tmp_path, 'cut', 20.0, stop_early, recorder_args=['--flush-period', '0.05'])
+    capsys.readouterr()
+    assert cli.main(['report', str(bag), '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out['finalized'] and out['partial'] and not out['complete']
+    assert not out['healthy'] and any('plant did not finish' in x for x in out['reasons']), out['reasons']
+    assert cli.main(['regress', str(bag)]) == 4
+    err = capsys.readouterr().err
+    assert 'is partial' in err and len(err.strip().splitlines()) == 1
+    assert cli.main(['regress', str(bag), '--accept-partial', '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out['partial'] and out['max_abs_deviation'] == 0.0

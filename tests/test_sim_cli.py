@@ -222,7 +222,7 @@ def test_reproduce_script_smoke(tmp_path):
 
 def test_deflection_at_Lb_from_a_bag_equals_sim():
     """bag_run.load gives the modes, so a recorded run reports delta(l = Lb) like `flexsat sim` does."""
-    from flexsat_ros import bag_run
+    from flexsat_ros.bag import run as bag_run
     tr, values = bag_run.load(REPO / 'bags' / 'sample_A1')
     _, m = run_a1(duration=20.0)
     got = report.metrics(tr)

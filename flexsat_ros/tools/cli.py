@@ -112,6 +112,7 @@ EXTRA_COMMANDS: list[tuple[str, str, str]] = [
     ('regress', 'flexsat_ros.tools.regress', 'drive a fresh controller with a recorded run, compare torques'),
     ('report', 'flexsat_ros.tools.report', 'summary and paper-style figure of a recorded run (bag)'),
     ('margins', 'flexsat_ros.tools.margins', 'torque delay the loop tolerates: predicted, simulated, over ROS'),
+    ('bag', 'flexsat_ros.bag.recover', 'bag tools: recover (finish an unfinished bag for every reader)'),
 ]
 
 

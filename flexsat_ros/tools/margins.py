@@ -79,7 +79,7 @@ def _ros_stable(values: dict, delay: float, envelope: float) -> bool:
 def ros_tracking_error(values: dict, delay: float) -> np.ndarray:
     """e_k of a recorded lockstep run over the judged window: whole samples of the delay in the link,
     the fraction in the plant's torque_delay."""
-    from .. import bag_run
+    from ..bag import run as bag_run
     from .sil import run_sil
     T = period_ns(values['rate_hz'])
     whole, frac = divmod(int(round(delay * 1e9)), T)
