@@ -135,12 +135,15 @@ def missing_samples(run: RunRecord) -> dict:
 
 
 def flip_chunk_byte(bag: Path) -> None:
-    """Flip one byte in the middle of the first chunk's compressed data (message indexes and the
-    summary's repeated records are not what a reader depends on; a chunk is)."""
+    """Flip one byte in the middle of the compressed data of the first chunk holding measurements
+    (message indexes and the summary's repeated records are not what a reader depends on; a chunk is;
+    the first chunks may hold only the nodes' start-up status and logs)."""
     from mcap.reader import SeekingReader
     f = next(bag.glob('*.mcap'))
     with open(f, 'rb') as fh:
-        chunk = SeekingReader(fh).get_summary().chunk_indexes[0]
+        summary = SeekingReader(fh).get_summary()
+    meas = next(c.id for c in summary.channels.values() if c.topic == '/flexsat/measurement')
+    chunk = next(c for c in summary.chunk_indexes if meas in c.message_index_offsets)
     data = bytearray(f.read_bytes())
     data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0xFF
     f.write_bytes(bytes(data))
