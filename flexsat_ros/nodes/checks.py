@@ -61,3 +61,26 @@ def run_start(msg) -> str:
     if not msg.frame_id:
         raise Invalid('run', 'run start without a run id')
     return msg.frame_id
+
+
+class RunFollower:
+    """Which run a node is in, from the latched run start (flexsat/run) the plant publishes."""
+
+    def __init__(self, faults):
+        self.run_id = ''
+        self.runs = 0
+        self._faults = faults
+
+    def take(self, msg) -> str | None:
+        """'first' for the first run heard (the node's fresh state is that run's), 'new' for a later one
+        (state to reset), None for the same run or a rejected message (counted)."""
+        try:
+            run_id = run_start(msg)
+        except Invalid as exc:
+            self._faults.report(exc.reason, f'run start rejected: {exc}')
+            return None
+        if run_id == self.run_id:
+            return None
+        self.runs += 1
+        first, self.run_id = not self.run_id, run_id
+        return 'first' if first else 'new'

@@ -58,26 +58,17 @@ class ControllerNode(Node):
         self._pending = None          # (t, psi, psi_dot) waiting for its reference
         self._last_t = None           # stamp of the last answered sample
         self._t_now = 0
-        self.run_id = ''
-        self.counts = dict(samples=0, repeats=0, superseded=0, runs=0, saturated=0)
+        self.counts = dict(samples=0, repeats=0, superseded=0, saturated=0)
         self.faults = Faults(self.get_logger())
+        self.run = checks.RunFollower(self.faults)
         self.errors: list[str] = []        # reasons this run's control is not to be trusted
         self.get_logger().info(f'adaptive law ready: ky_hat(0) = {self.law.ky_hat:g}, '
                                f'lam = {self.law.gains.lam:g}, gamma = {self.law.gains.gamma:g}')
 
     def _on_run(self, msg: Header):
-        try:
-            run_id = checks.run_start(msg)
-        except checks.Invalid as exc:
-            self.faults.report(exc.reason, f'run start rejected: {exc}')
+        if self.run.take(msg) != 'new':     # the first run's state is the node's fresh one
             return
-        if run_id == self.run_id:
-            return
-        self.counts['runs'] += 1
-        first, self.run_id = not self.run_id, run_id
-        if first:       # the state is this run's already: the law started fresh with the node
-            return
-        self.get_logger().info(f'run {run_id} started: estimates reset')
+        self.get_logger().info(f'run {self.run.run_id} started: estimates reset')
         self.errors = []
         self.law.reset()
         self._refs, self._pending, self._last_t = {}, None, None
@@ -169,8 +160,8 @@ class ControllerNode(Node):
             self.get_logger().info(f'{name} set to {value} (from the next sample)')
 
     def publish_status(self, message: str = 'running'):
-        values = dict(self.counts, **self.faults.values(), ky_hat=self.law.ky_hat, run_id=self.run_id,
-                      healthy=not self.errors)
+        values = dict(self.counts, **self.faults.values(), ky_hat=self.law.ky_hat, runs=self.run.runs,
+                      run_id=self.run.run_id, healthy=not self.errors)
         if self.errors:
             values['reasons'] = '; '.join(self.errors)
         self.status_pub.publish(self._t_now, level_of(self.faults.counts, self.errors), message, values)

@@ -47,22 +47,16 @@ class ReferenceNode(Node):
         self._msg.header.frame_id = m.ORBIT_FRAME
         self._last_tick = None
         self._sent: dict[int, tuple] = {}      # the latest published samples, by stamp
-        self.run_id = ''
-        self.counts = dict(published=0, runs=0)
+        self.counts = dict(published=0)
         self.faults = Faults(self.get_logger())
+        self.run = checks.RunFollower(self.faults)
 
     def _on_run(self, msg: Header):
-        try:
-            run_id = checks.run_start(msg)
-        except checks.Invalid as exc:
-            self.faults.report(exc.reason, f'run start rejected: {exc}')
+        started = self.run.take(msg)
+        if started is None:
             return
-        if run_id == self.run_id:
-            return
-        self.counts['runs'] += 1
-        first, self.run_id = not self.run_id, run_id
-        self.get_logger().info(f'run {run_id}: maneuver from t = 0')
-        if first:       # the generator has run from t = 0 since this node started
+        self.get_logger().info(f'run {self.run.run_id}: maneuver from t = 0')
+        if started == 'first':      # the generator has run from t = 0 since this node started
             return
         self.gen = CommandGenerator(generator_config(self.values))
         self._sent.clear()
@@ -93,7 +87,7 @@ class ReferenceNode(Node):
         t = m.to_ns(msg.clock)
         last = self._last_tick
         if last is not None and t < last:
-            self.faults.report('stale', f'clock went back to {t * 1e-9:.3f} s within run {self.run_id}: ignored')
+            self.faults.report('stale', f'clock went back to {t * 1e-9:.3f} s within run {self.run.run_id}: ignored')
             return
         self.faults.clear('stale')
         self._last_tick = t
@@ -118,7 +112,7 @@ class ReferenceNode(Node):
             self.get_logger().info(f'{name} set to {value} (from t = {self.gen.t_ns * 1e-9:.3f} s)')
 
     def publish_status(self, message: str = 'running'):
-        values = dict(self.counts, **self.faults.values(), run_id=self.run_id)
+        values = dict(self.counts, **self.faults.values(), runs=self.run.runs, run_id=self.run.run_id)
         self.status_pub.publish(self._last_tick or 0, level_of(self.faults.counts, []), message, values)
 
     def on_exit(self, interrupted: bool = False):
