@@ -18,10 +18,12 @@ setup(
         ('share/' + package_name + '/config', glob('config/*.yaml')),
     ],
     python_requires='>=3.10',
-    install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'mcap'],
+    install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'mcap',
+                      'pyarrow', 'tqdm', 'matplotlib'],   # pyarrow, tqdm, matplotlib: flexsat campaign
     extras_require={
         'plot': ['matplotlib'],
-        'test': ['pytest', 'matplotlib', 'rosbags', 'mcap-ros2-support'],
+        'cluster': ['dask', 'distributed'],   # flexsat campaign run --scheduler
+        'test': ['pytest', 'matplotlib', 'rosbags', 'mcap-ros2-support', 'dask', 'distributed'],
     },
     zip_safe=True,
     maintainer='flexsat_ros developers',

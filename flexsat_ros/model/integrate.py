@@ -97,6 +97,12 @@ class PlantIntegrator:
                        self._xa[:2 * N + 3], self._xa[1:N + 1], self._xa[N + 2:2 * N + 2],
                        buf[n_X + 4:], self._dbuf[2:])
 
+    def factors(self) -> dict:
+        """The fixed matrices and scalars one substep uses (for model/batch.py, which stacks them over runs):
+        W, V (predictor and corrector), R (the linear functionals of X in g), w0, wp_m, J1, Omega."""
+        return {'W': self._W, 'V': self._V, 'R': self._R, 'w0': self._w0, 'wp_m': self._wp_m,
+                'J1': self._J1, 'Omega': self._Om}
+
     def _g(self, X: np.ndarray, u: float) -> tuple[float, float, float]:
         """The nonlinear generalized force of eq. (2) beyond the linear model (13), as
         g = [g_psi, beta Mpp p + gm m_psip]: returns (g_psi, gm, beta)."""
@@ -177,6 +183,7 @@ class DisturbanceNoise:
 
     def __init__(self, seed: int, amplitude: float, tau_d: float, period: float, block: int = 4096):
         a = math.exp(-period / tau_d)
+        self.seed = seed
         self.scale = 0.5 * amplitude * math.sqrt((1.0 + a) / (1.0 - a))
         self._rng = np.random.Generator(np.random.PCG64(seed))
         self._block = block
@@ -190,3 +197,17 @@ class DisturbanceNoise:
         value = float(self._buf[self._i])
         self._i += 1
         return value if enabled else 0.0
+
+    def take(self, count: int, enabled: bool = True) -> np.ndarray:
+        """The next ``count`` values of ``next(enabled)`` as one array (the same numbers, drawn at once)."""
+        out = np.empty(count)
+        filled = 0
+        while filled < count:
+            if self._i >= len(self._buf):
+                self._buf = self._rng.standard_normal(self._block) * self.scale
+                self._i = 0
+            n = min(count - filled, len(self._buf) - self._i)
+            out[filled:filled + n] = self._buf[self._i:self._i + n]
+            self._i += n
+            filled += n
+        return out if enabled else np.zeros(count)

@@ -12,6 +12,7 @@ The equations are those of ../shared/model.md (eq. 2), written as M(p) q_ddot = 
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, replace
 
@@ -68,6 +69,14 @@ def tip_shape(num_modes: int) -> np.ndarray:
     return 1.0 - (-1.0) ** i + 0.5 * (-1.0) ** (i + 1) * (i * math.pi) ** 2
 
 
+@functools.lru_cache(maxsize=16)
+def _gauss_legendre(nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes and weights on [-1, 1], computed once per count (a campaign builds many models)."""
+    xg, wg = np.polynomial.legendre.leggauss(nodes)
+    xg.flags.writeable = wg.flags.writeable = False
+    return xg, wg
+
+
 def modal_integrals(sp: SpacecraftParams, nodes: int | None = None):
     """(Mpp, m_psip, Kpp, Cpp) of eq. (3) by Gauss-Legendre quadrature on [0, Lb].
 
@@ -76,7 +85,7 @@ def modal_integrals(sp: SpacecraftParams, nodes: int | None = None):
     """
     n = sp.num_modes
     nodes = nodes or 4 * n + 48
-    xg, wg = np.polynomial.legendre.leggauss(nodes)
+    xg, wg = _gauss_legendre(nodes)
     x = 0.5 * sp.Lb * (xg + 1.0)
     w = 0.5 * sp.Lb * wg
     phi, ddphi = _phi(np.arange(1, n + 1, dtype=float), x, sp.Lb)
