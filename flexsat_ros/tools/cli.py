@@ -93,6 +93,7 @@ EXTRA_COMMANDS: list[tuple[str, str, str]] = [
     ('sil', 'flexsat_ros.tools.sil', 'fly a run over ROS 2: node processes, recorded to a bag'),
     ('regress', 'flexsat_ros.tools.regress', 'drive a fresh controller with a recorded run, compare torques'),
     ('report', 'flexsat_ros.tools.report', 'summary and paper-style figure of a recorded run (bag)'),
+    ('campaign', 'flexsat_ros.tools.campaign.command', 'dispersion campaigns: run, rerun one case, report'),
 ]
 
 

@@ -1,0 +1,1 @@
+"""`flexsat campaign`: dispersion campaigns of the closed loop (spec, engine, store, summary, figures)."""
