@@ -272,6 +272,7 @@ def run_batch(batch: Batch) -> list:
         rec.X[K] = X
         rec.v[K] = batch.Phi_v(v)
     t = np.arange(K + 1) * (T * 1e-9)
+    tip = _dot(batch.tip[:, None, :], rec.X[:, 1:N + 1].transpose(1, 0, 2))       # K + 1 x R
     out = []
     for i in range(R):
         if i in failed:
@@ -279,7 +280,7 @@ def run_batch(batch: Batch) -> list:
             continue
         Xi = rec.X[:, :, i]
         out.append(LoopResult(t, Xi, rec.v[:, :, i], rec.u[:, i], rec.e[:, i], rec.ky[:, i], rec.U[:, :, i],
-                              rec.sat[:, i], Xi[:, 1:N + 1] @ batch.tip[:, i], N, dict(batch.values[i])))
+                              rec.sat[:, i], tip[:, i], N, dict(batch.values[i])))
     return out
 
 
