@@ -70,18 +70,18 @@ class Bar:
         self.bar.close()
 
 
-def finish(store, spec) -> tuple[dict, list[str]]:
+def finish(store, spec, with_figures: bool = True) -> tuple[dict, list[str]]:
     """Tables, summary.json and figures from the rows in DIR."""
     rows = store.rows()
     metrics = engine.metric_names(spec.base_values())
-    dispersed = [d.name for d in spec.dispersions]
+    dispersed = [d.name for d in spec.dispersions if d.dist != 'seed']   # a seed is a label, not a scale
     if rows:
         store.write_tables(rows)
     s = summod.summarize(rows, metrics, spec.requirements, dispersed, spec.runs)
     s.update(name=spec.name, version=store.manifest.get('version'), dispersed=dispersed,
              settling_time_definition=f'first time after which |psi - psi*| <= {spec.settling_band:g} |psi*| '
                                       'to the end of the run')
-    made = figures.write_all(store, rows, metrics, spec.requirements, dispersed) if rows else []
+    made = figures.write_all(store, rows, metrics, spec.requirements, dispersed) if rows and with_figures else []
     s['figures'] = made
     store.write_json('summary.json', s)
     return s, made
@@ -123,7 +123,7 @@ def _cmd_run(a) -> int:
         return 1
     bar.close()
     wall = time.monotonic() - t0
-    s, made = finish(store, spec)
+    s, _ = finish(store, spec, not a.no_figures)
     if a.sil:
         from . import silsample
         s['sil'] = silsample.fly_sample(store, spec, a.sil, info, progress=None if a.json else sys.stderr)
@@ -180,18 +180,20 @@ def add_arguments(p) -> None:
     r.add_argument('--scheduler', metavar='tcp://HOST:PORT', help='fly on this Dask distributed scheduler')
     r.add_argument('--sil', type=int, default=0, metavar='K',
                    help='also fly K runs (the worst among them) through the ROS node set and compare')
+    r.add_argument('--no-figures', action='store_true',
+                   help='skip the PNGs (`flexsat campaign report DIR` makes them later)')
     r.add_argument('--json', action='store_true', help='print the summary as one JSON object')
-    r.set_defaults(func=_cmd_run)
+    r.set_defaults(campaign_func=_cmd_run)
     r = sub.add_parser('rerun', help='fly one run of DIR again and compare with its stored row')
     r.add_argument('dir', metavar='DIR')
     r.add_argument('index', type=int, metavar='K')
     r.add_argument('--bag', metavar='BAGDIR', help='fly it through the ROS node set too, recorded here')
     r.add_argument('--json', action='store_true')
-    r.set_defaults(func=_cmd_rerun)
+    r.set_defaults(campaign_func=_cmd_rerun)
     r = sub.add_parser('report', help='summary and figures again from DIR alone')
     r.add_argument('dir', metavar='DIR')
     r.add_argument('--json', action='store_true')
-    r.set_defaults(func=_cmd_report)
+    r.set_defaults(campaign_func=_cmd_report)
 
 
 def run(a) -> int:
@@ -200,7 +202,7 @@ def run(a) -> int:
         print('flexsat campaign: error: --workers, --batch must be >= 1 and --sil >= 0', file=sys.stderr)
         return EXIT_USAGE
     try:
-        return a.func(a)
+        return a.campaign_func(a)
     except (specmod.SpecError, storemod.StoreError, yaml.YAMLError) as exc:
         print(f'flexsat campaign: error: {exc}', file=sys.stderr)
         return EXIT_USAGE

@@ -201,7 +201,7 @@ def run_dask(tasks: list, info: dict, address: str, on_done) -> None:
     except ImportError:
         raise EngineError('--scheduler needs Dask: pip install "flexsat_ros[cluster]"') from None
     try:
-        client = Client(address, timeout=15, set_as_default=False)
+        client = Client(address, timeout=15)
     except (OSError, TimeoutError) as exc:
         raise EngineError(f'cannot reach the Dask scheduler at {address}: {exc}') from None
     futures = []

@@ -73,8 +73,8 @@ def histograms(rows: list[dict], metrics: list[str], requirements, path: str) ->
         ax.set_xlabel(m, fontsize='small')
     for ax in axes.ravel()[len(cols_m):]:
         ax.set_visible(False)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.06, top=0.95, wspace=0.3, hspace=0.6)
+    fig.savefig(path, dpi=72)
     plt.close(fig)
     return path
 
@@ -88,8 +88,9 @@ def scatter(rows: list[dict], metrics: list[str], dispersed: list[str], path: st
     if not cols_m or not cols_p:
         return None
     plt = _plt()
+    from matplotlib.ticker import MaxNLocator
     fig, axes = plt.subplots(len(cols_m), len(cols_p), figsize=(3.2 * len(cols_p), 2.4 * len(cols_m)),
-                             squeeze=False)
+                             squeeze=False, sharex='col', sharey='row')
     ok = np.array([r['status'] == 'ok' for r in rows])
     for i, m in enumerate(cols_m):
         y = np.array([r[m] for r in rows], dtype=float)
@@ -103,8 +104,10 @@ def scatter(rows: list[dict], metrics: list[str], dispersed: list[str], path: st
             if j == 0:
                 ax.set_ylabel(m, fontsize='x-small')
             ax.tick_params(labelsize='x-small')
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
+            ax.xaxis.set_major_locator(MaxNLocator(3))
+            ax.yaxis.set_major_locator(MaxNLocator(3))
+    fig.subplots_adjust(left=0.08, right=0.99, bottom=0.05, top=0.99, wspace=0.35, hspace=0.35)
+    fig.savefig(path, dpi=60)
     plt.close(fig)
     return path
 

@@ -1,0 +1,187 @@
+#!/usr/bin/env python3
+"""Campaign engine throughput: 1000 dispersed runs of A1 against 1000 calls of the single-run simulator.
+
+1. `flexsat campaign run config/campaign_A1.yaml` (1000 runs of A1, 200 s at 100 Hz, N = 5, five dispersed
+   parameters), local engine, all cores: wall time of the whole command (spawn, runs, tables, summary,
+   figures) and of the runs alone.
+2. The single-run simulator (loop.simulate, what `flexsat sim` runs) on the same campaign's first runs,
+   one after another in this process: median seconds per run, times 1000 = the cost of calling it 1000
+   times. Ratio = that / the campaign's wall time.
+3. Runs/s against local workers (1, 2), same runs, automatic batch size.
+4. Runs/s against batch size (runs integrated together) in one process, 20 s runs (the cost per run is
+   linear in the duration).
+5. Dask overhead per run: a local `dask scheduler` and two `dask worker` processes; the same tasks through
+   run_dask and run_local; (t_dask - t_local) / runs.
+
+    python bench/campaign.py              # everything (~5 min on 2 shared cores)
+    python bench/campaign.py --quick      # tiny case
+
+Targets: 1000 runs <= 60 s on this 2-core machine; >= 10x the throughput of 1000 single-run calls.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as c  # noqa: E402
+
+from flexsat_ros.model.loop import simulate  # noqa: E402
+from flexsat_ros.tools.campaign import command, engine  # noqa: E402
+from flexsat_ros.tools.campaign import spec as specmod  # noqa: E402
+
+TARGET_SECONDS = 60.0
+TARGET_RATIO = 10.0
+SPEC = c.REPO / 'config' / 'campaign_A1.yaml'
+
+
+def spec_with(tmp: str, **changes) -> str:
+    """config/campaign_A1.yaml with top-level changes (runs, base overrides), written to tmp."""
+    import yaml
+    doc = yaml.safe_load(SPEC.read_text())
+    doc['base']['params_file'] = str(c.REPO / 'config' / 'A1.yaml')
+    overrides = changes.pop('overrides', {})
+    doc['base'].setdefault('overrides', {}).update(overrides)
+    doc.update(changes)
+    path = os.path.join(tmp, f'spec_{len(os.listdir(tmp))}.yaml')
+    with open(path, 'w') as f:
+        yaml.safe_dump(doc, f)
+    return path
+
+
+def run_cli(spec: str, out: str, *args) -> tuple[float, dict]:
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, '-m', 'flexsat_ros.tools.cli', 'campaign', 'run', spec, '--out', out,
+                           '--json', *args], capture_output=True, text=True, cwd=c.REPO)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f'campaign failed: {proc.stderr[-2000:]}')
+    return wall, json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def single_run_seconds(spec_path: str, n: int) -> float:
+    spec = command.load_spec(spec_path)
+    walls = []
+    for i in range(n):
+        _, values = spec.run_values(i)
+        t0 = time.perf_counter()
+        try:
+            simulate(values)
+        except ValueError:
+            pass
+        walls.append(time.perf_counter() - t0)
+    return c.median(walls)
+
+
+def items_and_info(spec_path: str, runs: int):
+    spec = command.load_spec(spec_path)
+    return [(i, *spec.run_values(i)) for i in range(runs)], command.info_for(spec)
+
+
+def batch_sweep(spec_path: str, sizes) -> list[dict]:
+    engine.pin_blas()
+    out = []
+    for b in sizes:
+        items, info = items_and_info(spec_path, b)
+        t0 = time.perf_counter()
+        engine.fly(items, info)
+        wall = time.perf_counter() - t0
+        out.append({'batch': b, 'seconds': c.rnd(wall), 'runs_per_s': c.rnd(b / wall)})
+        print(f'  batch {b:4d}: {wall:7.2f} s, {b / wall:7.2f} runs/s', flush=True)
+    return out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+def dask_overhead(spec_path: str, runs: int, batch: int) -> dict:
+    from flexsat_ros.tools.processes import ProcessSet
+    items, info = items_and_info(spec_path, runs)
+    tasks = engine.batches(items, 2, batch)
+    port = free_port()
+    bindir = os.path.dirname(sys.executable)
+    with ProcessSet(env=dict(os.environ, **engine.BLAS_ENV)) as procs:
+        procs.start([os.path.join(bindir, 'dask'), 'scheduler', '--host', '127.0.0.1', '--port', str(port),
+                     '--no-dashboard'], name='scheduler')
+        for k in range(2):
+            procs.start([os.path.join(bindir, 'dask'), 'worker', f'tcp://127.0.0.1:{port}', '--nthreads', '1',
+                         '--no-dashboard', '--name', f'w{k}'], name=f'worker{k}')
+        from distributed import Client
+        with Client(f'tcp://127.0.0.1:{port}', timeout=30) as client:
+            client.wait_for_workers(2, timeout=60)
+            client.run(lambda: __import__('flexsat_ros.tools.campaign.engine'))   # warm imports
+        t0 = time.perf_counter()
+        engine.run_dask(tasks, info, f'tcp://127.0.0.1:{port}', lambda r: None)
+        t_dask = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    engine.run_local(tasks, info, 2, lambda r: None)
+    t_local = time.perf_counter() - t0
+    return {'runs': runs, 'batch': batch, 'dask_s': c.rnd(t_dask), 'local_s': c.rnd(t_local),
+            'overhead_ms_per_run': c.rnd(1e3 * (t_dask - t_local) / runs)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap.add_argument('--quick', action='store_true', help='tiny case (checks the script works)')
+    ap.add_argument('--no-write', action='store_true', help='leave bench/results.md alone')
+    a = ap.parse_args()
+    m = c.machine()
+    tmp = tempfile.mkdtemp(prefix='flexsat_bench_campaign_')
+    try:
+        runs, dur = (16, 5.0) if a.quick else (1000, 200.0)
+        full = spec_with(tmp, runs=runs, overrides={'duration': dur})
+        print(f'1. campaign of {runs} runs, {dur:g} s each, all cores', flush=True)
+        wall, s = run_cli(full, os.path.join(tmp, 'full'))
+        print(f'   {wall:.1f} s whole command, {s["wall_time"]:.1f} s runs; success {s["successes"]}/{runs}')
+        n_single = 2 if a.quick else 3
+        t1 = single_run_seconds(full, n_single)
+        ratio = runs * t1 / wall
+        print(f'2. single-run loop: {t1:.2f} s per run -> {runs} calls {runs * t1:.0f} s; ratio {ratio:.1f}')
+        print('3. workers', flush=True)
+        wr = []
+        sub = spec_with(tmp, runs=8 if a.quick else 100, overrides={'duration': dur})
+        for w in (1, 2):
+            wall_w, s_w = run_cli(sub, os.path.join(tmp, f'w{w}'), '--workers', str(w))
+            wr.append({'workers': w, 'runs': s_w['runs_finished'], 'seconds': c.rnd(s_w['wall_time']),
+                       'runs_per_s': c.rnd(s_w['runs_finished'] / s_w['wall_time'])})
+            print(f'   {w} workers: {wr[-1]["runs_per_s"]} runs/s', flush=True)
+        print('4. batch size (20 s runs, one process)', flush=True)
+        short = spec_with(tmp, runs=256, overrides={'duration': 2.0 if a.quick else 20.0})
+        bs = batch_sweep(short, (1, 4) if a.quick else (1, 8, 32, 128, 256))
+        print('5. Dask overhead', flush=True)
+        dk = dask_overhead(short, 8 if a.quick else 64, 4 if a.quick else 8)
+        print(f'   {dk}')
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    figures = {'runs': runs, 'duration_s': dur, 'campaign_s': c.rnd(wall), 'runs_s': c.rnd(s['wall_time']),
+               'single_run_s': c.rnd(t1), 'single_x_runs_s': c.rnd(runs * t1), 'ratio': c.rnd(ratio),
+               'workers': wr, 'batch': bs, 'dask': dk, 'target_s': TARGET_SECONDS, 'target_ratio': TARGET_RATIO,
+               'met_time': wall <= TARGET_SECONDS, 'met_ratio': ratio >= TARGET_RATIO, 'quick': a.quick}
+    if not a.no_write and not a.quick:
+        body = (f'{runs} runs of A1 ({dur:g} s at 100 Hz, N = 5, five dispersed parameters), local engine, '
+                f'{os.cpu_count()} cores: **{wall:.1f} s** for the whole command ({s["wall_time"]:.1f} s of runs; '
+                f'target {TARGET_SECONDS:g} s). Single-run loop: {t1:.2f} s per run, so {runs} calls take '
+                f'{runs * t1:.0f} s: ratio **{ratio:.1f}** (target {TARGET_RATIO:g}).\n\n'
+                + c.table(['workers', 'runs', 's', 'runs/s'],
+                          [[w['workers'], w['runs'], w['seconds'], w['runs_per_s']] for w in wr]) + '\n\n'
+                + 'Batch size (20 s runs, one process):\n\n'
+                + c.table(['batch', 's', 'runs/s'], [[b['batch'], b['seconds'], b['runs_per_s']] for b in bs])
+                + f'\n\nDask (local scheduler, 2 workers, {dk["runs"]} runs of 20 s in tasks of {dk["batch"]}): '
+                f'{dk["dask_s"]} s against {dk["local_s"]} s local: {dk["overhead_ms_per_run"]} ms per run.\n')
+        c.update_results('campaign', 'Campaign engine (bench/campaign.py)', body, m, 'python bench/campaign.py')
+    c.print_json(figures)
+
+
+if __name__ == '__main__':
+    main()
