@@ -10,8 +10,8 @@
 3. Runs/s against local workers (1, 2), same runs, automatic batch size.
 4. Runs/s against batch size (runs integrated together) in one process, 20 s runs (the cost per run is
    linear in the duration).
-5. Dask overhead per run: a local `dask scheduler` and two `dask worker` processes; the same tasks through
-   run_dask and run_local; (t_dask - t_local) / runs.
+5. Dask overhead per run: a local `dask scheduler` and one `dask worker`; the same tasks through run_dask
+   and one after another in this process; (t_dask - t_in_process) / runs.
 
     python bench/campaign.py              # everything (~5 min on 2 shared cores)
     python bench/campaign.py --quick      # tiny case
@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import socket
 import subprocess
@@ -36,7 +37,6 @@ import _common as c  # noqa: E402
 
 from flexsat_ros.model.loop import simulate  # noqa: E402
 from flexsat_ros.tools.campaign import command, engine  # noqa: E402
-from flexsat_ros.tools.campaign import spec as specmod  # noqa: E402
 
 TARGET_SECONDS = 60.0
 TARGET_RATIO = 10.0
@@ -57,28 +57,42 @@ def spec_with(tmp: str, **changes) -> str:
     return path
 
 
-def run_cli(spec: str, out: str, *args) -> tuple[float, dict]:
+def children_cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def run_cli(spec: str, out: str, *args) -> tuple[float, dict, dict]:
+    """Wall time, summary and CPU use of one `flexsat campaign run` (its workers' CPU included: they are
+    waited for by the command, so their usage reaches ours once it exits)."""
+    cpu0, busy0 = children_cpu_s(), c.machine_busy_s()
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, '-m', 'flexsat_ros.tools.cli', 'campaign', 'run', spec, '--out', out,
                            '--json', *args], capture_output=True, text=True, cwd=c.REPO)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f'campaign failed: {proc.stderr[-2000:]}')
-    return wall, json.loads(proc.stdout.strip().splitlines()[-1])
+    cpu = children_cpu_s() - cpu0
+    busy = c.machine_busy_s()[0] - busy0[0]
+    load = {'cpu_s': c.rnd(cpu), 'other_jobs_cores': c.rnd(max(0.0, (busy - cpu) / wall)),
+            'idle_machine_estimate_s': c.rnd(cpu / (os.cpu_count() or 1))}
+    return wall, json.loads(proc.stdout.strip().splitlines()[-1]), load
 
 
-def single_run_seconds(spec_path: str, n: int) -> float:
+def single_run_seconds(spec_path: str, n: int) -> tuple[float, float]:
+    """Median wall and CPU seconds of loop.simulate on the campaign's first n runs, in this process."""
     spec = command.load_spec(spec_path)
-    walls = []
+    walls, cpus = [], []
     for i in range(n):
         _, values = spec.run_values(i)
-        t0 = time.perf_counter()
+        t0, p0 = time.perf_counter(), time.process_time()
         try:
             simulate(values)
         except ValueError:
             pass
         walls.append(time.perf_counter() - t0)
-    return c.median(walls)
+        cpus.append(time.process_time() - p0)
+    return c.median(walls), c.median(cpus)
 
 
 def items_and_info(spec_path: str, runs: int):
@@ -106,28 +120,30 @@ def free_port() -> int:
 
 
 def dask_overhead(spec_path: str, runs: int, batch: int) -> dict:
+    """The same tasks on a one-worker local cluster and one after another in this process."""
     from flexsat_ros.tools.processes import ProcessSet
     items, info = items_and_info(spec_path, runs)
-    tasks = engine.batches(items, 2, batch)
+    tasks = engine.batches(items, 1, batch)
     port = free_port()
     bindir = os.path.dirname(sys.executable)
     with ProcessSet(env=dict(os.environ, **engine.BLAS_ENV)) as procs:
         procs.start([os.path.join(bindir, 'dask'), 'scheduler', '--host', '127.0.0.1', '--port', str(port),
                      '--no-dashboard'], name='scheduler')
-        for k in range(2):
-            procs.start([os.path.join(bindir, 'dask'), 'worker', f'tcp://127.0.0.1:{port}', '--nthreads', '1',
-                         '--no-dashboard', '--name', f'w{k}'], name=f'worker{k}')
+        procs.start([os.path.join(bindir, 'dask'), 'worker', f'tcp://127.0.0.1:{port}', '--nthreads', '1',
+                     '--no-dashboard', '--name', 'w0'], name='worker0')
         from distributed import Client
         with Client(f'tcp://127.0.0.1:{port}', timeout=30) as client:
-            client.wait_for_workers(2, timeout=60)
+            client.wait_for_workers(1, timeout=60)
             client.run(lambda: __import__('flexsat_ros.tools.campaign.engine'))   # warm imports
         t0 = time.perf_counter()
         engine.run_dask(tasks, info, f'tcp://127.0.0.1:{port}', lambda r: None)
         t_dask = time.perf_counter() - t0
+    engine.pin_blas()
     t0 = time.perf_counter()
-    engine.run_local(tasks, info, 2, lambda r: None)
+    for t in tasks:
+        engine.fly(t, info)
     t_local = time.perf_counter() - t0
-    return {'runs': runs, 'batch': batch, 'dask_s': c.rnd(t_dask), 'local_s': c.rnd(t_local),
+    return {'runs': runs, 'batch': batch, 'dask_s': c.rnd(t_dask), 'in_process_s': c.rnd(t_local),
             'overhead_ms_per_run': c.rnd(1e3 * (t_dask - t_local) / runs)}
 
 
@@ -142,19 +158,22 @@ def main() -> None:
         runs, dur = (16, 5.0) if a.quick else (1000, 200.0)
         full = spec_with(tmp, runs=runs, overrides={'duration': dur})
         print(f'1. campaign of {runs} runs, {dur:g} s each, all cores', flush=True)
-        wall, s = run_cli(full, os.path.join(tmp, 'full'))
-        print(f'   {wall:.1f} s whole command, {s["wall_time"]:.1f} s runs; success {s["successes"]}/{runs}')
+        wall, s, load = run_cli(full, os.path.join(tmp, 'full'))
+        print(f'   {wall:.1f} s whole command, {s["wall_time"]:.1f} s runs; success {s["successes"]}/{runs}; '
+              f'{load}', flush=True)
         n_single = 2 if a.quick else 3
-        t1 = single_run_seconds(full, n_single)
-        ratio = runs * t1 / wall
-        print(f'2. single-run loop: {t1:.2f} s per run -> {runs} calls {runs * t1:.0f} s; ratio {ratio:.1f}')
+        t1, c1 = single_run_seconds(full, n_single)
+        ratio, ratio_cpu = runs * t1 / wall, runs * c1 / load['cpu_s']
+        print(f'2. single-run loop: {t1:.2f} s ({c1:.2f} s CPU) per run -> {runs} calls {runs * t1:.0f} s; '
+              f'ratio {ratio:.1f} (wall), {ratio_cpu:.1f} (CPU)', flush=True)
         print('3. workers', flush=True)
         wr = []
-        sub = spec_with(tmp, runs=8 if a.quick else 100, overrides={'duration': dur})
+        sub = spec_with(tmp, runs=8 if a.quick else 60, overrides={'duration': dur})
         for w in (1, 2):
-            wall_w, s_w = run_cli(sub, os.path.join(tmp, f'w{w}'), '--workers', str(w))
+            _, s_w, load_w = run_cli(sub, os.path.join(tmp, f'w{w}'), '--workers', str(w), '--no-figures')
             wr.append({'workers': w, 'runs': s_w['runs_finished'], 'seconds': c.rnd(s_w['wall_time']),
-                       'runs_per_s': c.rnd(s_w['runs_finished'] / s_w['wall_time'])})
+                       'runs_per_s': c.rnd(s_w['runs_finished'] / s_w['wall_time']),
+                       'other_jobs_cores': load_w['other_jobs_cores']})
             print(f'   {w} workers: {wr[-1]["runs_per_s"]} runs/s', flush=True)
         print('4. batch size (20 s runs, one process)', flush=True)
         short = spec_with(tmp, runs=256, overrides={'duration': 2.0 if a.quick else 20.0})
@@ -165,20 +184,26 @@ def main() -> None:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     figures = {'runs': runs, 'duration_s': dur, 'campaign_s': c.rnd(wall), 'runs_s': c.rnd(s['wall_time']),
-               'single_run_s': c.rnd(t1), 'single_x_runs_s': c.rnd(runs * t1), 'ratio': c.rnd(ratio),
+               **load, 'single_run_s': c.rnd(t1), 'single_run_cpu_s': c.rnd(c1),
+               'single_x_runs_s': c.rnd(runs * t1), 'ratio': c.rnd(ratio), 'ratio_cpu': c.rnd(ratio_cpu),
                'workers': wr, 'batch': bs, 'dask': dk, 'target_s': TARGET_SECONDS, 'target_ratio': TARGET_RATIO,
                'met_time': wall <= TARGET_SECONDS, 'met_ratio': ratio >= TARGET_RATIO, 'quick': a.quick}
     if not a.no_write and not a.quick:
         body = (f'{runs} runs of A1 ({dur:g} s at 100 Hz, N = 5, five dispersed parameters), local engine, '
                 f'{os.cpu_count()} cores: **{wall:.1f} s** for the whole command ({s["wall_time"]:.1f} s of runs; '
-                f'target {TARGET_SECONDS:g} s). Single-run loop: {t1:.2f} s per run, so {runs} calls take '
-                f'{runs * t1:.0f} s: ratio **{ratio:.1f}** (target {TARGET_RATIO:g}).\n\n'
-                + c.table(['workers', 'runs', 's', 'runs/s'],
-                          [[w['workers'], w['runs'], w['seconds'], w['runs_per_s']] for w in wr]) + '\n\n'
+                f'target {TARGET_SECONDS:g} s), {load["cpu_s"]:.0f} CPU s in the campaign processes while other '
+                f'jobs kept {load["other_jobs_cores"]:.2f} cores busy (on an idle machine: about '
+                f'{load["idle_machine_estimate_s"]:.0f} s). Single-run loop: {t1:.2f} s ({c1:.2f} CPU s) per run, '
+                f'so {runs} calls take {runs * t1:.0f} s: ratio **{ratio:.1f}** wall, {ratio_cpu:.1f} CPU '
+                f'(target {TARGET_RATIO:g}).\n\n'
+                + c.table(['workers', 'runs', 's', 'runs/s', 'other jobs (cores)'],
+                          [[w['workers'], w['runs'], w['seconds'], w['runs_per_s'], w['other_jobs_cores']]
+                           for w in wr]) + '\n\n'
                 + 'Batch size (20 s runs, one process):\n\n'
                 + c.table(['batch', 's', 'runs/s'], [[b['batch'], b['seconds'], b['runs_per_s']] for b in bs])
-                + f'\n\nDask (local scheduler, 2 workers, {dk["runs"]} runs of 20 s in tasks of {dk["batch"]}): '
-                f'{dk["dask_s"]} s against {dk["local_s"]} s local: {dk["overhead_ms_per_run"]} ms per run.\n')
+                + f'\n\nDask (local scheduler, one worker, {dk["runs"]} runs of 20 s in tasks of {dk["batch"]}): '
+                f'{dk["dask_s"]} s against {dk["in_process_s"]} s for the same tasks one after another in one '
+                f'process: {dk["overhead_ms_per_run"]} ms per run.\n')
         c.update_results('campaign', 'Campaign engine (bench/campaign.py)', body, m, 'python bench/campaign.py')
     c.print_json(figures)
 

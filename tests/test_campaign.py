@@ -6,12 +6,10 @@ import math
 import os
 import signal
 import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
 
@@ -224,3 +222,18 @@ def test_dask_cluster_losing_a_worker_gives_the_local_table(flown, tmp_path):
         assert proc.wait(120) == 0, proc.output()
         assert workers[1].running
     assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_sil_sample_flies_the_worst_run_through_the_nodes(flown, capsys):
+    spec, out, rows = flown
+    rc, text, _ = campaign('run', spec, '--out', out, '--sil', '2', '--json', '--no-figures', capsys=capsys)
+    s = json.loads(text)
+    assert rc == 0 and s['runs_flown_now'] == 0
+    margin = {r['index']: 9.5 - r['max_abs_torque'] for r in rows}
+    assert s['sil']['picked'][0] == min(margin, key=margin.get) and len(s['sil']['picked']) == 2
+    for r in s['sil']['runs']:
+        assert r['equal_to_single_run'] and r['max_rel_diff_vs_row'] <= 1e-9 and r['reproduced'], r
+        assert (Path(r['bag']) / 'metadata.yaml').exists()
+    assert s['sil']['all_reproduced']

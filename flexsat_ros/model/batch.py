@@ -132,7 +132,8 @@ class Batch:
         self.W = _Product(stack([x['W'] for x in f], axis=-1))
         self.V = _Product(stack([x['V'] for x in f], axis=-1))
         self.Rm = _Product(stack([x['R'] for x in f], axis=-1))
-        self.w0, self.wp_m, self.J1, self.Om = (np.array([x[k] for x in f]) for k in ('w0', 'wp_m', 'J1', 'Omega'))
+        self.w0, self.wp_m, self.J1, self.Om = (np.array([x[k] for x in f])
+                                                for k in ('w0', 'wp_m', 'J1', 'Omega'))
         self.Om2 = self.Om * self.Om
         self.substeps = np.array([pl.integrator.substeps for pl, _, _ in built])
         self.tip = stack([pl.sc.tip for pl, _, _ in built], axis=-1)

@@ -81,7 +81,9 @@ def finish(store, spec, with_figures: bool = True) -> tuple[dict, list[str]]:
     s.update(name=spec.name, version=store.manifest.get('version'), dispersed=dispersed,
              settling_time_definition=f'first time after which |psi - psi*| <= {spec.settling_band:g} |psi*| '
                                       'to the end of the run')
-    made = figures.write_all(store, rows, metrics, spec.requirements, dispersed) if rows and with_figures else []
+    made = []
+    if rows and with_figures:
+        made = figures.write_all(store, rows, metrics, spec.requirements, dispersed)
     s['figures'] = made
     store.write_json('summary.json', s)
     return s, made
@@ -113,8 +115,8 @@ def _cmd_run(a) -> int:
             engine.run_local(tasks, info, workers, on_done)
     except KeyboardInterrupt:
         bar.close()
-        print(f'\nflexsat campaign: interrupted; {len(store.done())} of {spec.runs} runs finished and kept in '
-              f'{a.out}; run the same command to resume', file=sys.stderr)
+        print(f'\nflexsat campaign: interrupted; {len(store.done())} of {spec.runs} runs finished and kept '
+              f'in {a.out}; run the same command to resume', file=sys.stderr)
         return EXIT_INTERRUPTED
     except engine.EngineError as exc:
         bar.close()
@@ -174,7 +176,8 @@ def add_arguments(p) -> None:
     sub = p.add_subparsers(dest='campaign_command', required=True, metavar='ACTION')
     r = sub.add_parser('run', help='fly every run of a spec (or resume it) into DIR')
     r.add_argument('spec', help='campaign spec (YAML), e.g. config/campaign_A1.yaml')
-    r.add_argument('--out', required=True, metavar='DIR', help='campaign directory (new, or the same to resume)')
+    r.add_argument('--out', required=True, metavar='DIR',
+                   help='campaign directory (new, or the same to resume)')
     r.add_argument('--workers', type=int, metavar='N', help='local worker processes (default: all cores)')
     r.add_argument('--batch', type=int, metavar='B', help='runs integrated together per task (default: auto)')
     r.add_argument('--scheduler', metavar='tcp://HOST:PORT', help='fly on this Dask distributed scheduler')

@@ -107,10 +107,12 @@ def fly(items: list, info: dict) -> list:
     _check_blas()
     try:
         batch = Batch([values for _, _, values in items])
-    except Exception:                           # one run that cannot be built: isolate it
-        if len(items) == 1:
-            raise
-        return [out for item in items for out in _fly_one(item, info)]
+    except Exception as exc:                    # noqa: BLE001 - a run that cannot be built is its row
+        if len(items) > 1:                      # isolate it: the others still fly
+            return [out for item in items for out in fly([item], info)]
+        index, seed, values = items[0]
+        applied = {k: values[k] for k in APPLIED}      # as requested: the model was never built
+        return [(_row(index, seed, applied, {}, info, 'error', f'{type(exc).__name__}: {exc}'), None)]
     out = []
     with np.errstate(all='ignore'):
         results = run_batch(batch)
@@ -124,29 +126,21 @@ def fly(items: list, info: dict) -> list:
     return out
 
 
-def _fly_one(item, info) -> list:
-    index, seed, values = item
-    try:
-        return fly([item], info)
-    except EngineError:
-        raise
-    except Exception as exc:                    # noqa: BLE001 - any failure of one run is its row
-        applied = {k: values[k] for k in APPLIED}      # as requested: the model was never built
-        return [(_row(index, seed, applied, {}, info, 'error', f'{type(exc).__name__}: {exc}'), None)]
-
-
 def batches(items: list, workers: int, batch_size: int | None = None) -> list[list]:
-    """Group runs by (N, T, K) and cut each group into tasks of at most ``batch_size`` runs (default:
-    an even share per worker, capped by MAX_BATCH and by MEMORY_PER_TASK)."""
+    """Group runs by (N, T, K) and cut each group into tasks of at most ``batch_size`` runs (default: the
+    fewest tasks within MAX_BATCH and MEMORY_PER_TASK, in a multiple of ``workers`` of even size, so
+    every worker finishes at about the same time)."""
     groups: dict = {}
     for item in items:
         v = item[2]
         groups.setdefault((v['num_modes'], period_ns(v['rate_hz']), num_samples(v)), []).append(item)
     out = []
     for (N, _, K), group in groups.items():
-        per_run = (K + 1) * (2 * N + 13) * 8
-        size = batch_size or max(1, min(MAX_BATCH, int(MEMORY_PER_TASK // per_run),
-                                        math.ceil(len(group) / workers)))
+        size = batch_size
+        if not size:
+            cap = max(1, min(MAX_BATCH, int(MEMORY_PER_TASK // ((K + 1) * (2 * N + 13) * 8))))
+            rounds = math.ceil(len(group) / (workers * cap))
+            size = math.ceil(len(group) / (workers * rounds))
         out += [group[i:i + size] for i in range(0, len(group), size)]
     return out
 

@@ -29,7 +29,8 @@ def envelopes(store, rows: list[dict], path: str) -> str | None:
     plt = _plt()
     fig, axes = plt.subplots(2, 1, figsize=(10, 8), sharex=True)
     lengths = {len(v['t']) for v in trajs.values()}
-    for ax, key, label in ((axes[0], 'pitch_error_deg', 'psi - v2 [deg]'), (axes[1], 'tip', 'tip deflection [m]')):
+    panels = ((axes[0], 'pitch_error_deg', 'psi - v2 [deg]'), (axes[1], 'tip', 'tip deflection [m]'))
+    for ax, key, label in panels:
         if len(lengths) == 1:
             t = next(iter(trajs.values()))['t']
             Y = np.array([v[key] for v in trajs.values()], dtype=float)

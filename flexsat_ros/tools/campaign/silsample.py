@@ -151,11 +151,13 @@ def text(s: dict) -> str:
 
 
 def rerun_text(r: dict) -> str:
+    again = ('identical row (bit for bit)' if r['batch_identical']
+             else 'differs in ' + ', '.join(r['differences']))
     lines = [f'run {r["index"]} (seed {r["seed"]}, {r["status"]}): '
-             + ('reproduced' if r['reproduced'] else 'NOT reproduced'),
-             f'  batch engine again: {"identical row (bit for bit)" if r["batch_identical"] else "differs in " + ", ".join(r["differences"])}']
+             + ('reproduced' if r['reproduced'] else 'NOT reproduced'), f'  batch engine again: {again}']
     if 'single_run_max_rel_diff' in r:
-        lines.append(f'  flexsat sim (single-run loop): max rel. diff of metrics {r["single_run_max_rel_diff"]:.1e}')
+        lines.append('  flexsat sim (single-run loop): max rel. diff of metrics '
+                     f'{r["single_run_max_rel_diff"]:.1e}')
     else:
         lines.append(f'  flexsat sim (single-run loop) stopped: {r["single_run_stopped"]}')
     for k, v in r['metrics'].items():

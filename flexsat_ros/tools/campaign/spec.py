@@ -74,7 +74,8 @@ class Dispersion:
             return float(a['median'] * math.exp(rng.normal(0.0, a['sigma'])))
         if d == 'choice':
             values, weights = a['values'], a.get('weights')
-            k = int(rng.choice(len(values), p=None if weights is None else np.asarray(weights) / sum(weights)))
+            p = None if weights is None else np.asarray(weights, dtype=float) / sum(weights)
+            k = int(rng.choice(len(values), p=p))
             return values[k]
         return int(rng.integers(0, params.BY_NAME[self.name].high, endpoint=True))
 
@@ -184,8 +185,8 @@ def from_doc(doc, path: str, metric_names=None, base_values: dict | None = None)
                 runs=_integer(doc, 'runs', 1, None), seed=_integer(doc, 'seed', 0, None),
                 dispersions=[_dispersion(n, body) for n, body in (doc.get('dispersions') or {}).items()],
                 requirements=[_requirement(t, metric_names) for t in (doc.get('requirements') or [])],
-                settling_band=_number(doc, 'settling_band', 0.02), retain_points=_integer(doc, 'retain_points',
-                                                                                         2, None, 1000),
+                settling_band=_number(doc, 'settling_band', 0.02),
+                retain_points=_integer(doc, 'retain_points', 2, None, 1000),
                 doc=json.loads(json.dumps(doc, default=str)), _base=base_values)
     try:
         spec.base_values()
@@ -205,7 +206,8 @@ def _checked(where: str, name: str, value):
 
 def _integer(doc, key, low, high, default=None) -> int:
     value = doc.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int) or value < low or (high is not None and value > high):
+    if (isinstance(value, bool) or not isinstance(value, int) or value < low
+            or (high is not None and value > high)):
         raise SpecError(f'{key}: expected an integer >= {low}, got {value!r}')
     return value
 
@@ -222,7 +224,8 @@ def _dispersion(name: str, body) -> Dispersion:
     if name not in params.BY_NAME:
         raise SpecError(f'{where}: unknown parameter; known: {", ".join(params.BY_NAME)}')
     if name not in APPLIED:
-        raise SpecError(f'{where}: not used by the simulation (a SIL/node setting), so it cannot be dispersed')
+        raise SpecError(f'{where}: not used by the simulation (a SIL/node setting), so it cannot be '
+                        'dispersed')
     if not isinstance(body, dict) or body.get('dist') not in DISTRIBUTIONS:
         raise SpecError(f'{where}: expected {{dist: one of {", ".join(DISTRIBUTIONS)}, ...}}')
     dist = body['dist']

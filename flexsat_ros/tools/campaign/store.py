@@ -72,7 +72,8 @@ class CampaignDir:
         if os.path.isdir(path) and os.listdir(path):
             store = cls.open(path)
             if store.manifest.get('digest') != spec.digest():
-                raise StoreError(f'{path} holds a different campaign (spec {store.manifest.get("spec_file")}, '
+                raise StoreError(f'{path} holds a different campaign (spec '
+                                 f'{store.manifest.get("spec_file")}, '
                                  f'other parameters or seed); nothing overwritten: choose another --out')
             store.rows()          # every finished row readable, or an error before any run
             return store
