@@ -231,9 +231,11 @@ def test_sil_sample_flies_the_worst_run_through_the_nodes(flown, capsys):
     rc, text, _ = campaign('run', spec, '--out', out, '--sil', '2', '--json', '--no-figures', capsys=capsys)
     s = json.loads(text)
     assert rc == 0 and s['runs_flown_now'] == 0
-    margin = {r['index']: 9.5 - r['max_abs_torque'] for r in rows}
+    margin = {r['index']: min((9.5 - r['max_abs_torque']) / 9.5, (60 - abs(r['final_pitch_error_deg'])) / 60)
+              for r in rows}
     assert s['sil']['picked'][0] == min(margin, key=margin.get) and len(s['sil']['picked']) == 2
     for r in s['sil']['runs']:
-        assert r['equal_to_single_run'] and r['max_rel_diff_vs_row'] <= 1e-9 and r['reproduced'], r
+        assert r['equal_to_single_run'] and r['single_run_max_rel_diff_vs_row'] <= 1e-9, r
+        assert r['reproduced'] and r['samples_missing_in_bag'] in (0, 1), r
         assert (Path(r['bag']) / 'metadata.yaml').exists()
     assert s['sil']['all_reproduced']

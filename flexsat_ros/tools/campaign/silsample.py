@@ -21,6 +21,7 @@ from ...model.integrate import NonFiniteError
 from ...model.loop import simulate
 
 REL_TOL = 1e-9
+SIL_TOL = 1e-12     # the nodes compute the same loop; the bag's tip is summed in another order
 
 
 def _same(a, b) -> bool:
@@ -51,22 +52,40 @@ def _single_run(values: dict, band: float) -> dict | str:
         return str(exc)
 
 
-def fly_sil(values: dict, bag_dir: str, case: str, band: float, progress=None) -> tuple[dict, dict | str]:
-    """One lockstep SIL flight recorded to bag_dir (reused if already recorded): its bag's metrics, and
-    loop.simulate's computed here, where the node processes' environment (BLAS threads) is."""
+def fly_sil(values: dict, bag_dir: str, case: str, band: float, progress=None) -> dict:
+    """One lockstep SIL flight recorded to bag_dir (reused if already recorded), compared here (where the
+    node processes' environment, BLAS threads included, is) with loop.simulate on the samples the bag
+    holds: {'metrics' (the bag's), 'single' (loop.simulate's, full run), 'max_rel_diff_vs_single',
+    'samples_missing' (controls the bag lacks at the end)}."""
     from ... import bag_run
-    from .. import sil
+    from .. import report, sil
     if not os.path.exists(bag_dir):
         sil.run_sil(values, bag_dir, progress=progress, case=case)
     tr, _ = bag_run.load(bag_dir)
-    return engine.trajectory_metrics(tr, band), _single_run(values, band)
+    out = {'metrics': engine.trajectory_metrics(tr, band)}
+    try:
+        with np.errstate(all='ignore'):
+            full = report.from_loop(simulate(values))
+    except NonFiniteError as exc:
+        return dict(out, single=str(exc), max_rel_diff_vs_single=math.inf, samples_missing=None)
+    out['single'] = engine.trajectory_metrics(full, band)
+    n, k = len(tr.t), len(tr.u)
+    same_span = report.Trajectory(full.t[:n], full.psi[:n], full.v[:n], full.tip[:n], full.modes[:n],
+                                  full.t_u[:k], full.u[:k], full.e[:k], full.ky_hat[:k], full.U_hat[:k])
+    diff = max_rel_diff(engine.trajectory_metrics(same_span, band), out['metrics'])
+    return dict(out, max_rel_diff_vs_single=diff, samples_missing=len(full.u) - k)
 
 
-def _compare_sil(index: int, bag: str, m_sil: dict, row: dict, single) -> dict:
-    exact = isinstance(single, dict) and all(_same(single[k], m_sil.get(k)) for k in single)
-    rel = max_rel_diff(row, m_sil)
-    return {'index': index, 'bag': bag, 'equal_to_single_run': exact, 'max_rel_diff_vs_row': rel,
-            'reproduced': exact and rel <= REL_TOL}
+def _compare_sil(index: int, bag: str, flight: dict, row: dict) -> dict:
+    """The flight against loop.simulate (round-off: SIL_TOL) and, through it, the stored row (REL_TOL)."""
+    single = flight['single']
+    to_row = max_rel_diff(row, single) if isinstance(single, dict) else math.inf
+    equal = flight['max_rel_diff_vs_single'] <= SIL_TOL
+    return {'index': index, 'bag': bag, 'equal_to_single_run': equal,
+            'max_rel_diff_vs_single_run': flight['max_rel_diff_vs_single'],
+            'samples_missing_in_bag': flight['samples_missing'], 'single_run_max_rel_diff_vs_row': to_row,
+            'max_rel_diff_vs_row': max_rel_diff(row, flight['metrics']),
+            'reproduced': equal and to_row <= REL_TOL}
 
 
 def rerun(row: dict, spec, info: dict, bag: str | None, progress=None) -> dict:
@@ -95,20 +114,25 @@ def _rerun(row: dict, spec, info: dict, bag: str | None, show: bool) -> dict:
     out['metrics'] = {k: row[k] for k in info['metrics']}
     out['reproduced'] = out['seed_matches'] and out['batch_identical'] and single_ok
     if bag:
-        m_sil, _ = fly_sil(values, bag, f'{spec.name}#{index}', spec.settling_band, progress)
-        out['sil'] = _compare_sil(index, bag, m_sil, row, single)
+        flight = fly_sil(values, bag, f'{spec.name}#{index}', spec.settling_band, progress)
+        out['sil'] = _compare_sil(index, bag, flight, row)
         out['reproduced'] = out['reproduced'] and out['sil']['reproduced']
     return out
 
 
+def relative_margin(row: dict, requirements) -> float:
+    """The run's smallest requirement margin as a fraction of its bound (negative: failed)."""
+    return min(q.margin(row) / (abs(q.bound) or 1.0) for q in requirements)
+
+
 def choose(rows: list[dict], k: int, requirements, seed: int) -> list[int]:
-    """The worst run (smallest requirement margin; largest |max_abs_*| first metric without requirements)
-    and k - 1 more drawn with a generator seeded by the campaign seed, among runs that flew to the end."""
+    """The worst run (smallest relative_margin; largest first max_abs_* metric without requirements) and
+    k - 1 more drawn with a generator seeded by the campaign seed, among runs that flew to the end."""
     flown = [r for r in rows if r['status'] in ('ok', 'failed requirement')]
     if not flown or k <= 0:
         return []
     if requirements:
-        worst = min(flown, key=lambda r: min(q.margin(r) for q in requirements))
+        worst = min(flown, key=lambda r: relative_margin(r, requirements))
     else:
         key = next(c for c in flown[0] if c.startswith('max_abs_'))
         worst = max(flown, key=lambda r: abs(r[key]))
@@ -133,8 +157,7 @@ def fly_sample(store, spec, k: int, info: dict, progress=None) -> dict:
                    for index, values, bag in jobs]
         results = []
         for (index, values, bag), fut in zip(jobs, futures):
-            m_sil, single = fut.result()
-            results.append(_compare_sil(index, bag, m_sil, rows[index], single))
+            results.append(_compare_sil(index, bag, fut.result(), rows[index]))
             if progress:
                 print(f'  SIL run {index}: {"reproduced" if results[-1]["reproduced"] else "DIFFERS"}',
                       file=progress)
@@ -145,8 +168,7 @@ def text(s: dict) -> str:
     lines = [f'SIL sample: {len(s["runs"])} runs (worst first): '
              + ('all reproduce their offline rows' if s['all_reproduced'] else 'SOME DIFFER')]
     for r in s['runs']:
-        lines.append(f'  run {r["index"]}: equal to flexsat sim {r["equal_to_single_run"]}, max rel. diff '
-                     f'to its row {r["max_rel_diff_vs_row"]:.1e}; bag {r["bag"]}')
+        lines.append(_sil_line(r))
     return '\n'.join(lines)
 
 
@@ -163,7 +185,12 @@ def rerun_text(r: dict) -> str:
     for k, v in r['metrics'].items():
         lines.append(f'    {k:<28}{v!r}')
     if 'sil' in r:
-        s = r['sil']
-        lines.append(f'  SIL (bag {s["bag"]}): equal to flexsat sim {s["equal_to_single_run"]}, '
-                     f'max rel. diff to the row {s["max_rel_diff_vs_row"]:.1e}')
+        lines.append(_sil_line(r['sil']))
     return '\n'.join(lines)
+
+
+def _sil_line(r: dict) -> str:
+    missing = r['samples_missing_in_bag']
+    return (f'  SIL run {r["index"]}: equal to flexsat sim {r["equal_to_single_run"]} (max rel. diff '
+            f'{r["max_rel_diff_vs_single_run"]:.1e}' + (f', bag lacks the last {missing} controls' if missing
+                                                       else '') + f'); bag {r["bag"]}')
