@@ -7,10 +7,12 @@ raises for one bad run. Rows go to ``on_done`` as tasks finish, in any order.
 """
 from __future__ import annotations
 
+import asyncio
+import logging
 import math
 import os
 import signal
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import CancelledError, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
 
@@ -203,8 +205,10 @@ def run_dask(tasks: list, info: dict, address: str, on_done) -> None:
         futures = [client.submit(fly, t, info, pure=False, retries=1) for t in tasks]
         for fut in dask_completed(futures):
             on_done(fut.result())
-    except (OSError, TimeoutError) as exc:
-        raise EngineError(f'lost the Dask scheduler at {address}: {exc}; finished runs are kept') from None
+    except (OSError, TimeoutError, asyncio.CancelledError, CancelledError) as exc:
+        why = ' '.join(str(exc).split()) or type(exc).__name__
+        logging.getLogger('distributed').setLevel(logging.CRITICAL)   # its reconnect tracebacks: said here
+        raise EngineError(f'lost the Dask scheduler at {address} ({why})') from None
     finally:
         client.cancel(futures)
         client.close()
