@@ -135,14 +135,17 @@ def dask_overhead(spec_path: str, runs: int, batch: int) -> dict:
         with Client(f'tcp://127.0.0.1:{port}', timeout=30) as client:
             client.wait_for_workers(1, timeout=60)
             client.run(lambda: __import__('flexsat_ros.tools.campaign.engine'))   # warm imports
-        t0 = time.perf_counter()
-        engine.run_dask(tasks, info, f'tcp://127.0.0.1:{port}', lambda r: None)
-        t_dask = time.perf_counter() - t0
-    engine.pin_blas()
-    t0 = time.perf_counter()
-    for t in tasks:
-        engine.fly(t, info)
-    t_local = time.perf_counter() - t0
+        engine.pin_blas()
+        t_dask, t_local = [], []          # interleaved, best of two each: the load drifts
+        for _ in range(2):
+            t0 = time.perf_counter()
+            engine.run_dask(tasks, info, f'tcp://127.0.0.1:{port}', lambda r: None)
+            t_dask.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            for t in tasks:
+                engine.fly(t, info)
+            t_local.append(time.perf_counter() - t0)
+        t_dask, t_local = min(t_dask), min(t_local)
     return {'runs': runs, 'batch': batch, 'dask_s': c.rnd(t_dask), 'in_process_s': c.rnd(t_local),
             'overhead_ms_per_run': c.rnd(1e3 * (t_dask - t_local) / runs)}
 

@@ -103,11 +103,11 @@ class _Product:
         self._tmp = np.empty(At.shape[1:])
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        tmp = self._tmp
+        tmp, multiply = self._tmp, np.multiply
         (j0, c0), rest = self.cols[0], self.cols[1:]
         out = c0 * x[j0]
         for j, c in rest:
-            np.multiply(c, x[j], out=tmp)
+            multiply(c, x[j], out=tmp)
             out += tmp
         return out
 
@@ -135,6 +135,9 @@ class Batch:
         self.w0, self.wp_m, self.J1, self.Om = (np.array([x[k] for x in f])
                                                 for k in ('w0', 'wp_m', 'J1', 'Omega'))
         self.Om2 = self.Om * self.Om
+        # The constant leading factors of _g's products, as the single-run expressions group them.
+        self._m3Om2, self._3Om2, self._m15Om2, self._2Om = -3.0 * self.Om2, 3.0 * self.Om2, -1.5 * self.Om2, \
+            2.0 * self.Om
         self.substeps = np.array([pl.integrator.substeps for pl, _, _ in built])
         self.tip = stack([pl.sc.tip for pl, _, _ in built], axis=-1)
         laws = [law for _, law, _ in built]
@@ -178,11 +181,10 @@ class Batch:
         s, pMpd = _dot(Mp, p), _dot(Mp, pd)
         mp, mwp, kwp, cwpd = r[N], r[N + 1], r[N + 2], r[N + 3]
         psi, psid, d = X[0], X[N + 1], X[2 * N + 2]
-        Om, Om2 = self.Om, self.Om2
         s2, c2, s1 = np.sin(2.0 * psi), np.cos(2.0 * psi), np.sin(psi)
-        h_psi = -3.0 * Om2 * s2 * (self.J1 - 0.5 * s) - 2.0 * (psid + Om) * pMpd - 3.0 * Om2 * c2 * mp
-        beta = psid * psid + 2.0 * Om * psid + 3.0 * Om2 * s1 * s1
-        gm = -1.5 * Om2 * s2
+        h_psi = self._m3Om2 * s2 * (self.J1 - 0.5 * s) - 2.0 * (psid + self.Om) * pMpd - self._3Om2 * c2 * mp
+        beta = psid * psid + self._2Om * psid + self._3Om2 * s1 * s1
+        gm = self._m15Om2 * s2
         wF = self.w0 * (u + d + h_psi) + gm * self.wp_m + beta * mwp - kwp - cwpd
         return h_psi - s / (1.0 + s * self.w0) * wF, gm, beta
 

@@ -22,7 +22,7 @@ from .. import report
 from ...model.batch import APPLIED, Batch, Diverged, run_batch
 from ...model.loop import num_samples, period_ns, simulate
 
-MEMORY_PER_TASK = 768e6     # bytes of recorded trajectories one task may hold
+MEMORY_PER_TASK = 1e9       # bytes of recorded trajectories one task may hold
 MAX_BATCH = 256             # runs per task: throughput is flat beyond this (bench/campaign.py)
 RESTARTS = 3                # times a broken local pool is rebuilt before giving up
 # BLAS thread count changes the round-off of the model's matrix exponentials, so every run is flown with

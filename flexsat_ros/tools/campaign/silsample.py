@@ -21,6 +21,9 @@ from ...model.integrate import NonFiniteError
 from ...model.loop import simulate
 
 REL_TOL = 1e-9
+# A lockstep plant holds the last torque when none arrives within torque_timeout of wall time, which a
+# loaded machine can cause; a comparison flight waits at least this long instead (a node setting only).
+SIL_TORQUE_TIMEOUT = 60.0
 SIL_TOL = 1e-12     # the nodes compute the same loop; the bag's tip is summed in another order
 
 
@@ -59,10 +62,12 @@ def fly_sil(values: dict, bag_dir: str, case: str, band: float, progress=None) -
     'samples_missing' (controls the bag lacks at the end)}."""
     from ... import bag_run
     from .. import report, sil
+    status = {}
     if not os.path.exists(bag_dir):
-        sil.run_sil(values, bag_dir, progress=progress, case=case)
+        node_values = dict(values, torque_timeout=max(values['torque_timeout'], SIL_TORQUE_TIMEOUT))
+        status = sil.run_sil(node_values, bag_dir, progress=progress, case=case)
     tr, _ = bag_run.load(bag_dir)
-    out = {'metrics': engine.trajectory_metrics(tr, band)}
+    out = {'metrics': engine.trajectory_metrics(tr, band), 'timeouts': status.get('timeouts')}
     try:
         with np.errstate(all='ignore'):
             full = report.from_loop(simulate(values))
@@ -84,6 +89,7 @@ def _compare_sil(index: int, bag: str, flight: dict, row: dict) -> dict:
     return {'index': index, 'bag': bag, 'equal_to_single_run': equal,
             'max_rel_diff_vs_single_run': flight['max_rel_diff_vs_single'],
             'samples_missing_in_bag': flight['samples_missing'], 'single_run_max_rel_diff_vs_row': to_row,
+            'plant_timeouts': flight['timeouts'],
             'max_rel_diff_vs_row': max_rel_diff(row, flight['metrics']),
             'reproduced': equal and to_row <= REL_TOL}
 
