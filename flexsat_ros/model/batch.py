@@ -92,23 +92,23 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 class _Product:
-    """y = A x per run for a stack A (m x n x R), summed column by column in a fixed order. Every run's
-    result is then the same numbers whatever the batch around it (a reduction such as einsum's may change
-    its summation order with the batch size), so a run reproduces bit for bit in any batch. Columns that
-    are zero in every run are skipped."""
+    """y = A x per run for a stack A (m x n x R), each y_i summed over j = 0, 1, ... in that order, so a
+    run's result is the same numbers whatever the batch around it and a run reproduces bit for bit in any
+    batch. With the run axis last and R >= 2, einsum keeps that order (it loops over j outside, runs
+    inside; tests/test_batch.py checks it against the loop); a batch of one run, where einsum would sum
+    over j with partial sums of its own, adds the columns one by one."""
 
     def __init__(self, A: np.ndarray):
-        At = np.ascontiguousarray(A.transpose(1, 0, 2))          # n x m x R: column j contiguous
-        self.cols = [(j, At[j]) for j in range(len(At)) if np.any(At[j])]
-        self._tmp = np.empty(At.shape[1:])
+        self.A = np.ascontiguousarray(A)
+        self.R = A.shape[2]
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        tmp, multiply = self._tmp, np.multiply
-        (j0, c0), rest = self.cols[0], self.cols[1:]
-        out = c0 * x[j0]
-        for j, c in rest:
-            multiply(c, x[j], out=tmp)
-            out += tmp
+        if self.R >= 2:
+            return np.einsum('ijr,jr->ir', self.A, x)
+        A = self.A
+        out = A[:, 0] * x[0]
+        for j in range(1, A.shape[1]):
+            out += A[:, j] * x[j]
         return out
 
 
