@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from flexsat_ros import params
-from flexsat_ros.model.batch import APPLIED, Batch, Diverged, simulate_many
+from flexsat_ros.model.batch import APPLIED, Batch, Diverged, RunProduct, simulate_many
 from flexsat_ros.model.integrate import NonFiniteError
 from flexsat_ros.model.loop import simulate
 from flexsat_ros.tools import report
@@ -65,6 +65,17 @@ def test_a_run_is_the_same_numbers_in_any_batch():
     for r in (crowd[2], crowd[6], crowd[10]):
         for f in FIELDS:
             assert np.array_equal(getattr(r, f), getattr(alone, f)), f
+
+
+@pytest.mark.parametrize('m, n', [(3, 3), (9, 13), (13, 22), (13, 7)])
+def test_products_sum_in_the_same_order_in_any_batch(m, n):
+    """The einsum path (R >= 2) adds the columns in the order the one-run loop does, bit for bit."""
+    rng = np.random.default_rng(m * n)
+    A = rng.standard_normal((m, n, 40)) * 10.0 ** rng.uniform(-8, 8, (m, n, 40))
+    x = rng.standard_normal((n, 40)) * 10.0 ** rng.uniform(-5, 5, (n, 40))
+    alone = np.stack([RunProduct(A[:, :, i:i + 1])(x[:, i:i + 1])[:, 0] for i in range(40)], axis=-1)
+    for R in (2, 3, 17, 40):
+        assert np.array_equal(RunProduct(A[:, :, :R])(x[:, :R]), alone[:, :R])
 
 
 def test_divergence_is_a_row_not_an_abort():

@@ -91,7 +91,7 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-class _Product:
+class RunProduct:
     """y = A x per run for a stack A (m x n x R), each y_i summed over j = 0, 1, ... in that order, so a
     run's result is the same numbers whatever the batch around it and a run reproduces bit for bit in any
     batch. With the run axis last and R >= 2, einsum keeps that order (it loops over j outside, runs
@@ -129,9 +129,9 @@ class Batch:
         self.R = len(runs)
         f = [pl.integrator.factors() for pl, _, _ in built]
         stack = np.stack
-        self.W = _Product(stack([x['W'] for x in f], axis=-1))
-        self.V = _Product(stack([x['V'] for x in f], axis=-1))
-        self.Rm = _Product(stack([x['R'] for x in f], axis=-1))
+        self.W = RunProduct(stack([x['W'] for x in f], axis=-1))
+        self.V = RunProduct(stack([x['V'] for x in f], axis=-1))
+        self.Rm = RunProduct(stack([x['R'] for x in f], axis=-1))
         self.w0, self.wp_m, self.J1, self.Om = (np.array([x[k] for x in f])
                                                 for k in ('w0', 'wp_m', 'J1', 'Omega'))
         self.Om2 = self.Om * self.Om
@@ -159,7 +159,7 @@ class Batch:
         self._buf = np.empty((n_X + 4 + self.N, self.R))
         self._dbuf = np.empty((2 + self.N, self.R))
         self._uniform = bool(np.all(self.substeps == self.substeps[0]))
-        self.Phi_v = _Product(stack([gen.transition(self.T_ns) for _, _, gen in built], axis=-1))
+        self.Phi_v = RunProduct(stack([gen.transition(self.T_ns) for _, _, gen in built], axis=-1))
         self.v0 = stack([gen.v for _, _, gen in built], axis=-1)
 
     def applied_values(self, i: int) -> dict:
