@@ -74,8 +74,7 @@ def run_cli(spec: str, out: str, *args) -> tuple[float, dict, dict]:
         raise SystemExit(f'campaign failed: {proc.stderr[-2000:]}')
     cpu = children_cpu_s() - cpu0
     busy = c.machine_busy_s()[0] - busy0[0]
-    load = {'cpu_s': c.rnd(cpu), 'other_jobs_cores': c.rnd(max(0.0, (busy - cpu) / wall)),
-            'idle_machine_estimate_s': c.rnd(cpu / (os.cpu_count() or 1))}
+    load = {'cpu_s': c.rnd(cpu), 'other_jobs_cores': c.rnd(max(0.0, (busy - cpu) / wall))}
     return wall, json.loads(proc.stdout.strip().splitlines()[-1]), load
 
 
@@ -171,9 +170,11 @@ def main() -> None:
               f'ratio {ratio:.1f} (wall), {ratio_cpu:.1f} (CPU)', flush=True)
         print('3. workers', flush=True)
         wr = []
-        sub = spec_with(tmp, runs=8 if a.quick else 60, overrides={'duration': dur})
+        n_sub = 8 if a.quick else 120        # two tasks of n_sub / 2 runs: one after another, or at once
+        sub = spec_with(tmp, runs=n_sub, overrides={'duration': dur})
         for w in (1, 2):
-            _, s_w, load_w = run_cli(sub, os.path.join(tmp, f'w{w}'), '--workers', str(w), '--no-figures')
+            _, s_w, load_w = run_cli(sub, os.path.join(tmp, f'w{w}'), '--workers', str(w), '--batch',
+                                     str(n_sub // 2), '--no-figures')
             wr.append({'workers': w, 'runs': s_w['runs_finished'], 'seconds': c.rnd(s_w['wall_time']),
                        'runs_per_s': c.rnd(s_w['runs_finished'] / s_w['wall_time']),
                        'other_jobs_cores': load_w['other_jobs_cores']})
@@ -195,10 +196,10 @@ def main() -> None:
         body = (f'{runs} runs of A1 ({dur:g} s at 100 Hz, N = 5, five dispersed parameters), local engine, '
                 f'{os.cpu_count()} cores: **{wall:.1f} s** for the whole command ({s["wall_time"]:.1f} s of runs; '
                 f'target {TARGET_SECONDS:g} s), {load["cpu_s"]:.0f} CPU s in the campaign processes while other '
-                f'jobs kept {load["other_jobs_cores"]:.2f} cores busy (on an idle machine: about '
-                f'{load["idle_machine_estimate_s"]:.0f} s). Single-run loop: {t1:.2f} s ({c1:.2f} CPU s) per run, '
+                f'jobs kept {load["other_jobs_cores"]:.2f} cores busy. Single-run loop: {t1:.2f} s ({c1:.2f} CPU s) per run, '
                 f'so {runs} calls take {runs * t1:.0f} s: ratio **{ratio:.1f}** wall, {ratio_cpu:.1f} CPU '
                 f'(target {TARGET_RATIO:g}).\n\n'
+                + 'Workers (two tasks of half the runs each, 200 s runs):\n\n'
                 + c.table(['workers', 'runs', 's', 'runs/s', 'other jobs (cores)'],
                           [[w['workers'], w['runs'], w['seconds'], w['runs_per_s'], w['other_jobs_cores']]
                            for w in wr]) + '\n\n'
