@@ -1,6 +1,7 @@
 """`flexsat campaign`: a small campaign end to end (table, applied values, metrics equal to the single-run
 loop, summary, figures from DIR alone, rerun of one case, resume), bad input before any run, foreign and
-damaged directories, Ctrl-C and resume, and a real Dask cluster losing a worker mid-campaign."""
+damaged directories, Ctrl-C and resume, a killed local worker, a real Dask cluster losing a worker
+mid-campaign, and the SIL sample through the node processes."""
 import json
 import math
 import os
@@ -239,3 +240,24 @@ def test_sil_sample_flies_the_worst_run_through_the_nodes(flown, capsys):
         assert r['reproduced'] and r['samples_missing_in_bag'] in (0, 1), r
         assert (Path(r['bag']) / 'metadata.yaml').exists()
     assert s['sil']['all_reproduced']
+
+
+def worker_pids(pid: int) -> list[int]:
+    """The campaign command's pool workers (children running multiprocessing's spawn_main)."""
+    kids = [int(k) for k in Path(f'/proc/{pid}/task/{pid}/children').read_text().split()]
+    return [k for k in kids if b'spawn_main' in Path(f'/proc/{k}/cmdline').read_bytes()]
+
+
+@pytest.mark.slow
+def test_a_killed_local_worker_is_replaced_and_loses_nothing(flown, tmp_path):
+    spec, _, rows = flown
+    out = tmp_path / 'dir'
+    with ProcessSet() as procs:
+        proc = run_cli(['run', spec, '--out', out, '--workers', '2', '--batch', '1', '--json', '--no-figures'],
+                       procs, 'campaign')
+        wait_rows(out, 2, proc)
+        victims = worker_pids(proc.pid)
+        assert victims, 'no pool workers found'
+        os.kill(victims[0], signal.SIGKILL)
+        assert proc.wait(120) == 0, proc.output()
+    assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)
