@@ -129,12 +129,16 @@ def test_resume_flies_only_what_is_missing(flown, capsys):
 
 
 @pytest.mark.parametrize('change, words', [
-    ({'dispersions': {'hub_inertial': {'dist': 'uniform', 'low': 1.0, 'high': 2.0}}}, 'hub_inertial: unknown'),
+    ({'dispersions': {'hub_inertial': {'dist': 'uniform', 'low': 1.0, 'high': 2.0}}},
+     'hub_inertial: unknown'),
     ({'dispersions': {'gamma': {'dist': 'normal', 'mean': 0.01, 'sigma': -1.0}}}, 'sigma must be > 0'),
     ({'dispersions': {'gamma': {'dist': 'uniform', 'low': 0.02, 'high': 0.01}}}, 'low 0.02 > high 0.01'),
-    ({'dispersions': {'hub_inertia': {'dist': 'uniform', 'low': -5.0, 'high': 10.0}}}, 'hub_inertia: -5.0 is out'),
-    ({'dispersions': {'hub_inertia': {'dist': 'normal', 'mean': 10.0, 'sigma': 100.0}}}, 'outside the accepted'),
-    ({'dispersions': {'clock_mode': {'dist': 'choice', 'values': ['realtime']}}}, 'not used by the simulation'),
+    ({'dispersions': {'hub_inertia': {'dist': 'uniform', 'low': -5.0, 'high': 10.0}}},
+     'hub_inertia: -5.0 is out'),
+    ({'dispersions': {'hub_inertia': {'dist': 'normal', 'mean': 10.0, 'sigma': 100.0}}},
+     'outside the accepted'),
+    ({'dispersions': {'clock_mode': {'dist': 'choice', 'values': ['realtime']}}},
+     'not used by the simulation'),
     ({'dispersions': {'gamma': {'dist': 'cauchy'}}}, 'expected {dist: one of'),
     ({'requirements': ['max_abs_torqe <= 50']}, 'unknown metric max_abs_torqe'),
     ({'requirements': ['max_abs_torque is small']}, 'expected "METRIC OP NUMBER"'),
@@ -168,8 +172,8 @@ def test_foreign_damaged_or_other_dir_is_refused_untouched(flown, tmp_path, caps
 
 
 def run_cli(args, procs, name):
-    return procs.start([sys.executable, '-m', 'flexsat_ros.tools.cli', 'campaign', *map(str, args)], name=name,
-                       cwd=str(REPO))
+    return procs.start([sys.executable, '-m', 'flexsat_ros.tools.cli', 'campaign', *map(str, args)],
+                       name=name, cwd=str(REPO))
 
 
 def wait_rows(out: Path, n: int, proc, timeout=120.0) -> None:
@@ -194,7 +198,7 @@ def test_ctrl_c_keeps_finished_runs_and_the_same_command_resumes(flown, tmp_path
     kept = len(os.listdir(out / 'rows'))
     assert 2 <= kept < 8
     assert cli.main(['campaign', *map(str, args)]) == 0
-    assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)      # the same table as without the stop
+    assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)      # as if never stopped
 
 
 def free_port() -> int:
@@ -253,8 +257,8 @@ def test_a_killed_local_worker_is_replaced_and_loses_nothing(flown, tmp_path):
     spec, _, rows = flown
     out = tmp_path / 'dir'
     with ProcessSet() as procs:
-        proc = run_cli(['run', spec, '--out', out, '--workers', '2', '--batch', '1', '--json', '--no-figures'],
-                       procs, 'campaign')
+        proc = run_cli(['run', spec, '--out', out, '--workers', '2', '--batch', '1', '--json',
+                        '--no-figures'], procs, 'campaign')
         wait_rows(out, 2, proc)
         victims = worker_pids(proc.pid)
         assert victims, 'no pool workers found'
