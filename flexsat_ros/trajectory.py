@@ -25,5 +25,10 @@ class Trajectory:
 
 
 def deflection_at_Lb(modes: np.ndarray, values: dict) -> np.ndarray:
-    """delta(l = Lb) on each row of p, for the beam of the run's parameters."""
-    return modes @ shape_at_Lb(spacecraft_params(values))
+    """delta(l = Lb) on each row of p, for the beam of the run's parameters. Summed mode by mode in order,
+    so the value does not depend on the array's memory layout (a campaign row equals its rerun bit for bit)."""
+    shape = shape_at_Lb(spacecraft_params(values))
+    out = modes[:, 0] * shape[0]
+    for i in range(1, len(shape)):
+        out = out + modes[:, i] * shape[i]
+    return out

@@ -9,7 +9,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from flexsat_ros import bag_run, params
+from flexsat_ros import params
+from flexsat_ros.bag import run as bag_run
 from flexsat_ros.model.loop import simulate
 from flexsat_ros.tools import netns
 from flexsat_ros.tools.sil import run_sil

@@ -96,6 +96,12 @@ class PlantIntegrator:
                        self._xa[:2 * N + 3], self._xa[1:N + 1], self._xa[N + 2:2 * N + 2],
                        buf[n_X + 4:], self._dbuf[2:])
 
+    def factors(self) -> dict:
+        """The fixed matrices and scalars one substep uses (for model/batch.py, which stacks them over runs):
+        W, V (predictor and corrector), R (the linear functionals of X in g), w0, wp_m, J1, Omega."""
+        return {'W': self._W, 'V': self._V, 'R': self._R, 'w0': self._w0, 'wp_m': self._wp_m,
+                'J1': self._J1, 'Omega': self._Om}
+
     def _g(self, X, x, p, pd, u):
         """The nonlinear generalized force of eq. (2) beyond the linear model (13), as
         g = [g_psi, beta Mpp p + gm m_psip]; returns (g_psi, gm, beta). Works on preallocated views
@@ -165,6 +171,7 @@ class DisturbanceNoise:
 
     def __init__(self, seed: int, amplitude: float, tau_d: float, period: float, block: int = 4096):
         a = math.exp(-period / tau_d)
+        self.seed = seed
         self.scale = 0.5 * amplitude * math.sqrt((1.0 + a) / (1.0 - a))
         self._rng = np.random.Generator(np.random.PCG64(seed))
         self._block = block
@@ -177,3 +184,16 @@ class DisturbanceNoise:
             self._start += len(self._buf)
             self._buf = self._rng.standard_normal(self._block) * self.scale
         return float(self._buf[k - self._start])
+
+    def take(self, k0: int, count: int) -> np.ndarray:
+        """w_k for k0 <= k < k0 + count as one array (the same numbers as ``at``, drawn at once)."""
+        out = np.empty(count)
+        filled = 0
+        while filled < count:
+            k = k0 + filled
+            self.at(k)                          # the block holding w_k
+            i = k - self._start
+            n = min(count - filled, len(self._buf) - i)
+            out[filled:filled + n] = self._buf[i:i + n]
+            filled += n
+        return out

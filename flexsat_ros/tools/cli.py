@@ -113,6 +113,7 @@ EXTRA_COMMANDS: list[tuple[str, str, str]] = [
     ('report', 'flexsat_ros.tools.report', 'summary and paper-style figure of a recorded run (bag)'),
     ('margins', 'flexsat_ros.tools.margins', 'torque delay the loop tolerates: predicted, simulated, over ROS'),
     ('bag', 'flexsat_ros.bag.recover', 'bag tools: recover (finish an unfinished bag for every reader)'),
+    ('campaign', 'flexsat_ros.tools.campaign.command', 'dispersion campaigns: run, rerun one case, report'),
 ]
 
 
