@@ -305,7 +305,7 @@ def write_params(path, values: dict) -> str:
     A node-name key ('plant:') only matches the node in the root namespace, so namespaced test runs
     need this; each node picks its own names from the table and ignores the rest.
     """
-    body = {p.name: values[p.name] for p in params.TABLE}
+    body = {p.name: values[p.name] for p in params.TABLE if p.node in params.RUN_NODES}
     with open(path, 'w') as f:
         yaml.safe_dump({'/**': {'ros__parameters': body}}, f, sort_keys=False)
     return str(path)

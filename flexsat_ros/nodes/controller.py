@@ -26,7 +26,7 @@ from ..model import NonFiniteError
 from ..model.adaptive import AdaptiveLaw
 from ..model.config import law_config
 from . import checks, parameters
-from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, level_of
+from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, summary
 from .faults import Faults
 from .qos import LATCHED_QOS, LOOP_QOS
 from .spin import run_node
@@ -160,16 +160,12 @@ class ControllerNode(Node):
             self.get_logger().info(f'{name} set to {value} (from the next sample)')
 
     def publish_status(self, message: str = 'running'):
-        values = dict(self.counts, **self.faults.values(), ky_hat=self.law.ky_hat, runs=self.run.runs,
-                      run_id=self.run.run_id, healthy=not self.errors)
-        if self.errors:
-            values['reasons'] = '; '.join(self.errors)
-        self.status_pub.publish(self._t_now, level_of(self.faults.counts, self.errors), message, values)
+        values = dict(self.counts, ky_hat=self.law.ky_hat, runs=self.run.runs, run_id=self.run.run_id)
+        self.status_pub.report(self._t_now, message, values, self.faults, self.errors)
 
     def on_exit(self, interrupted: bool = False):
         self.publish_status('stopped')
-        self.get_logger().info('controller stopped: ' + ', '.join(
-            f'{k}={v}' for k, v in {**self.counts, **self.faults.values()}.items()))
+        self.get_logger().info(summary('controller stopped', {**self.counts, **self.faults.values()}))
 
 
 def main(args=None):

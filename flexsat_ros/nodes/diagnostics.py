@@ -28,6 +28,19 @@ class StatusPublisher:
         self._pub.publish(msg)
 
 
+    def report(self, t_ns: int, message: str, values: dict, faults, errors=()) -> None:
+        """A node's status: its values, its fault counts, healthy and the reasons if not."""
+        values = dict(values, **faults.values(), healthy=not errors)
+        if errors:
+            values['reasons'] = '; '.join(errors)
+        self.publish(t_ns, level_of(faults.counts, errors), message, values)
+
+
+def summary(head: str, values: dict) -> str:
+    """The one final log line of a node: 'head: key=value, ...'."""
+    return f'{head}: ' + ', '.join(f'{k}={v}' for k, v in values.items())
+
+
 def level_of(faults: dict, errors: list) -> int:
     """ERROR with a reason to stop trusting the run, WARN with faults counted, else OK."""
     return ERROR if errors else (WARN if faults else OK)

@@ -39,7 +39,7 @@ from ..model import NonFiniteError, ValidityError
 from ..model.config import num_samples, plant_config
 from ..model.loop import PlantModel, bin_arrivals
 from . import checks, parameters
-from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, level_of
+from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, level_of, summary
 from .faults import Faults
 from .qos import LATCHED_QOS, LOOP_QOS
 from .spin import run_node
@@ -280,7 +280,7 @@ class PlantNode(Node):
         self._publish_truth(self.model.t_ns, self.model.X, self.u_applied)
         self.done = True
         self.publish_status()
-        self.get_logger().info(self._summary('run complete'))
+        self.get_logger().info(summary('run complete', self.status()))
 
     def _error(self, reason: str):
         if reason not in self.errors:
@@ -293,14 +293,11 @@ class PlantNode(Node):
         self.done = True
         self.publish_status()
 
-    def _summary(self, head: str) -> str:
-        return f'{head}: ' + ', '.join(f'{k}={v}' for k, v in self.status().items())
-
     def on_exit(self, interrupted: bool = False):
         """A final status and summary; let the last messages leave before the participant goes."""
         if not self.done:
             self.publish_status('interrupted')
-            self.get_logger().info(self._summary('run interrupted'))
+            self.get_logger().info(summary('run interrupted', self.status()))
         for pub in (self.pub_truth, self.pub_clock, self.status_pub.publisher):
             pub.wait_for_all_acked(Duration(seconds=2.0))
 

@@ -25,7 +25,7 @@ from ..model import NonFiniteError
 from ..model.config import generator_config
 from ..model.reference import CommandGenerator
 from . import checks, parameters
-from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, level_of
+from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, summary
 from .faults import Faults
 from .qos import LATCHED_QOS, LOOP_QOS
 from .spin import run_node
@@ -112,13 +112,12 @@ class ReferenceNode(Node):
             self.get_logger().info(f'{name} set to {value} (from t = {self.gen.t_ns * 1e-9:.3f} s)')
 
     def publish_status(self, message: str = 'running'):
-        values = dict(self.counts, **self.faults.values(), runs=self.run.runs, run_id=self.run.run_id)
-        self.status_pub.publish(self._last_tick or 0, level_of(self.faults.counts, []), message, values)
+        values = dict(self.counts, runs=self.run.runs, run_id=self.run.run_id)
+        self.status_pub.report(self._last_tick or 0, message, values, self.faults)
 
     def on_exit(self, interrupted: bool = False):
         self.publish_status('stopped')
-        self.get_logger().info('reference stopped: ' + ', '.join(
-            f'{k}={v}' for k, v in {**self.counts, **self.faults.values()}.items()))
+        self.get_logger().info(summary('reference stopped', {**self.counts, **self.faults.values()}))
 
 
 def main(args=None):
