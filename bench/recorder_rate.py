@@ -5,8 +5,9 @@ A publisher process sends sensor_msgs/JointState shaped like the plant's truth s
 joints with position, velocity, effort) on flexsat/truth at a given rate for a few seconds; the recorder
 (flexsat_ros.nodes.recorder, recording only that topic) writes its bag; the count in the bag
 (flexsat_ros.bag.bag_info) is compared with the number sent. Rates increase until two in a row lose
-messages. Each rate runs twice: with the publisher's history depth of the loop (LOOP_QOS, KEEP_LAST 10,
-reliable: a slow reader loses what the writer overwrites) and with depth 1000 (the recorder's own limit).
+messages. Each rate runs twice: with a publisher history depth of 10 (KEEP_LAST 10, reliable: a slow
+reader loses what the writer overwrites; the loop's depth before LOOP_QOS became 1000) and with depth
+1000 (LOOP_QOS now).
 The publisher paces with sleep and catches up in bursts when late; it waits until the recorder has
 acknowledged everything (wait_for_all_acked) before exiting, and the recorder is stopped (SIGINT) only
 once it is idle, so a backlog it works off late still counts.

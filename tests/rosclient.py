@@ -42,9 +42,9 @@ from nominal import num_samples
 
 DEFAULT_TIMEOUT = 20.0     # s: generous, the machine is shared
 
-# Our subscriptions: the loop topics' reliability and durability, but a deep reader history. With the
-# nodes' depth 10 a Python executor that falls behind a lockstep run (several hundred messages a
-# second on three topics) would see the oldest samples overwritten in its reader queue.
+# Our subscriptions: the loop topics' reliability and durability, but a deeper reader history than the
+# nodes' writers (LOOP_QOS): a Python executor that falls behind a lockstep run (several hundred
+# messages a second on three topics) must not see the oldest samples overwritten in its reader queue.
 COLLECT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000,
                          reliability=LOOP_QOS.reliability, durability=LOOP_QOS.durability)
 

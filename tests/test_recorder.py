@@ -75,8 +75,8 @@ def record_run(procs: ProcessSet, tmp: Path, *, retry: bool = True, name: str = 
     """Fly one lockstep run with the recorder started first; stop it with SIGINT (or 'kill').
 
     The bag must hold every sample. Rarely, on a heavily loaded machine, the middleware loses a
-    stretch of samples to the recorder (a loop publisher's KEEP_LAST 10 history is overwritten
-    before DDS can repair; the recorder reports it as 'lost'): then the run is flown once more,
+    stretch of samples to the recorder (a loop publisher's history is overwritten before DDS can
+    repair; the recorder counts it as lost): then the run is flown once more,
     with a warning, since such a loss is not what the callers test.
     """
     try:
