@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Real time: the SIL with clock_mode realtime (the plant on a wall timer) at 100 Hz and 1 kHz: missed
-deadlines and torque age (arrival - sample time, p50 / p99 / max), from the plant's 'run complete:' line.
+deadlines and torque age (arrival - sample time, p50 / p99 / max), from the plant's final /diagnostics status.
 
 The case is A2 by default: A1's high gain (ky_hat(0) = -1e5) makes the sampled loop unstable with a few ms
 of torque delay, which is physics, not a timing fault (README, Time); A2 (ky_hat(0) = 0) is insensitive.
@@ -10,6 +10,8 @@ run on a fresh ROS domain; per-process CPU per cycle is read from /proc.
     python bench/realtime.py                        # A2, 60 s at 100 Hz and at 1 kHz, with the recorder
     python bench/realtime.py --recorder both --repeat 3
     python bench/realtime.py --quick                # tiny case (the test)
+    python bench/realtime.py -p realtime_freeze_gc:=true -p realtime_priority:=20 -p "realtime_cpus:='1'"
+                                                    # the plant's realtime options (nodes/realtime.py)
 
 Target: no missed deadline at 100 Hz. Prints a table, updates bench/results.md (unless --no-write) and ends
 with one JSON line.

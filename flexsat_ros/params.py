@@ -151,6 +151,13 @@ TABLE: tuple[Param, ...] = (
     _p('validity_tip_ratio', 'plant', 'float', 0.2, '-', '-',
        'the model is trusted while |tip deflection| <= this times Lb; beyond, the run ends as diverged',
        0.0, 10.0, low_open=True),
+    _p('realtime_priority', 'plant', 'int', 0, '-', '-',
+       'realtime: SCHED_FIFO priority of the plant process (needs root or CAP_SYS_NICE); 0: the default '
+       'scheduler', 0, 99),
+    _p('realtime_cpus', 'plant', 'str', '', '-', '-',
+       'realtime: CPUs to pin the plant process to, e.g. "1" or "0,1"; empty: no pinning'),
+    _p('realtime_freeze_gc', 'plant', 'bool', False, '-', '-',
+       'realtime: freeze and disable Python garbage collection for the run (no collection pause in a cycle)'),
     _p('disturbance_enabled', 'plant', 'bool', False, 'd', '-', 'add the random disturbance torque d(t)',
        live=True),
     _p('disturbance_amplitude', 'plant', 'float', 1.0, '-', 'N m',

@@ -253,8 +253,12 @@ def test_realtime_mode(procs, ros, tmp_path):
                   rate_hz=100.0)
     K, ns = num_samples(values), '/rt'
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
-    run = loop.fly(values, 'plant', timeout=40.0, all_torques=False)
+    run = loop.fly(values, 'plant', 'realtime_freeze_gc:=true', "realtime_cpus:='0'", timeout=40.0,
+                   all_torques=False)
     status = run['status']
+    # The options asked for are applied and said so (pinning to CPU 0 is allowed for any process).
+    assert status['realtime_options'] == ('garbage collection frozen and disabled for the run; '
+                                          'pinned to CPU 0'), status
     assert status['cycles'] == K and status['done'] is True, status
     for key in ('torque_age_p50_us', 'torque_age_p99_us', 'torque_age_max_us', 'missed_deadlines'):
         assert key in status, (key, status)

@@ -15,7 +15,8 @@ clock_mode lockstep: publish the sample at t_k, wait for a valid torque stamped 
     sent again every ``RESEND_PERIOD`` while unanswered; after ``torque_timeout`` (for the first sample of a
     run started by its peers, at least FIRST_ANSWER_TIMEOUT) the ``timeout_action`` torque is applied.
     CONTROLLER_LOST timeouts in a row mark the run unhealthy.
-clock_mode realtime: a wall timer at rate_hz; each period is integrated at its end with the torques that
+clock_mode realtime: a wall timer at rate_hz (options: SCHED_FIFO, CPU affinity, garbage collection off,
+    nodes/realtime.py; a warning with numbers when the machine does not hold the rate); each period is integrated at its end with the torques that
     arrived in it, each in force from the first of ``HOLD_BINS`` sub-intervals after its arrival plus
     ``torque_delay`` (one landing beyond the period's end acts in a later period).
 The run ends at ``duration`` (exit 0), or diverged (exit 1, the reason logged and on /diagnostics).
@@ -42,6 +43,7 @@ from . import checks, parameters
 from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, level_of, summary
 from .faults import Faults
 from .qos import LATCHED_QOS, LOOP_QOS
+from .realtime import WATCH_WINDOW, DeadlineWatch, apply_options
 from .spin import run_node
 
 RESEND_PERIOD = 0.1     # s (wall), lockstep
@@ -86,6 +88,8 @@ class PlantNode(Node):
         self._by_peers = False
         self._wall0 = None
         self.ages: list[float] = []
+        self.rt_options: list[str] = []    # realtime options applied or refused, as reported
+        self.rate_warning = ''             # the last 'does not hold the rate' warning
         self.create_timer(STATUS_PERIOD, self.publish_status, clock=WALL_CLOCK)
         self._start_timer = self.create_timer(0.05, self._try_start)
         self.get_logger().info(
@@ -137,10 +141,7 @@ class PlantNode(Node):
         if self.mode == 'lockstep':
             self._start_watchdog()
         else:
-            self._arrivals: list[tuple[float, float]] = []   # (periods after t_k it acts, torque)
-            self._answered = False
-            self._tick_wall = time.monotonic()
-            self.create_timer(self.model.T_ns * 1e-9, self._tick)
+            self._start_realtime()
         self._send_sample()
 
     # --- publishing --------------------------------------------------------------------------------
@@ -250,6 +251,17 @@ class PlantNode(Node):
             self._finish()
 
     # --- realtime ----------------------------------------------------------------------------------
+    def _start_realtime(self):
+        v = self.values
+        for applied, text in apply_options(v['realtime_priority'], v['realtime_cpus'], v['realtime_freeze_gc']):
+            (self.get_logger().info if applied else self.get_logger().error)(text)
+            self.rt_options.append(text)
+        self._watch = DeadlineWatch(v['rate_hz'])
+        self._arrivals: list[tuple[float, float]] = []   # (periods after t_k it acts, torque)
+        self._answered = False
+        self._tick_wall = time.monotonic()
+        self.create_timer(self.model.T_ns * 1e-9, self._tick)
+
     def _tick(self):
         if self.done:
             return
@@ -259,6 +271,11 @@ class PlantNode(Node):
             self.faults.report('deadline', 'torque missed its deadline: previous torque held')
         else:
             self.faults.clear('deadline')
+        warning = self._watch.tick(not self._answered,
+                                   lambda: float(np.median(self.ages[-WATCH_WINDOW:])) * 1e6 if self.ages else None)
+        if warning:
+            self.get_logger().warning(warning)
+            self.rate_warning = warning
         X0, t0 = self.model.X, self.model.t_ns
         # Torques taking effect after this period's end (torque_delay) carry over to the next.
         due = [(f, u) for f, u in self._arrivals if f < 1.0]
@@ -311,6 +328,10 @@ class PlantNode(Node):
         s = dict(self.counts, **self.faults.values(), sim_time=round(sim, 9), wall_time=round(wall, 6),
                  real_time_factor=round(sim / wall, 3) if wall > 0 else 0.0, done=self.done,
                  healthy=not self.errors, run_id=self.run_id)
+        if self.rt_options:
+            s['realtime_options'] = '; '.join(self.rt_options)
+        if self.rate_warning:
+            s['rate_warning'] = self.rate_warning
         if self.ages:
             a = np.array(self.ages) * 1e6
             s.update(torque_age_p50_us=round(float(np.percentile(a, 50)), 1),
