@@ -31,7 +31,7 @@ def test_defaults_are_copies():
     d['Gamma'][0] = 99.0
     assert params.defaults()['Gamma'][0] == 0.02
     assert set(params.defaults('controller')) == {p.name for p in TABLE if p.node == 'controller'}
-    assert set(params.defaults()) == {p.name for p in TABLE if p.node in NODES}   # what `flexsat sim` runs
+    assert set(params.defaults()) == {p.name for p in TABLE if p.node in params.RUN_NODES}   # a run
     assert set(params.defaults('recorder')) == {p.name for p in TABLE if p.node == 'recorder'}
     with pytest.raises(ParameterError, match='recorder node'):
         params.resolve(None, ['bag:=x'])
@@ -53,7 +53,7 @@ def test_paper_values_are_the_defaults():
 def test_round_trip_through_a_params_file(tmp_path):
     doc = {}
     for p in TABLE:
-        if p.node in NODES:
+        if p.node in params.RUN_NODES:
             doc.setdefault(p.node, {'ros__parameters': {}})['ros__parameters'][p.name] = p.default
     path = tmp_path / 'all.yaml'
     path.write_text(yaml.safe_dump(doc))
