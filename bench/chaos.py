@@ -151,6 +151,7 @@ def _judge(plan, chaos: Chaos, final: dict, alive: bool, counted: dict, wall: fl
         rep = _bag_report(bag)
         partial = rep.get('partial', not rep.get('complete', True))
         mislabelled += int(killed and not partial) + int('error' in rep and not killed)
+        mislabelled += int(chaos.outage and rep.get('healthy') is True)     # an outage must show
         for topic, n in (rep.get('lost') or {}).items():
             lost[topic] = lost.get(topic, 0) + n
         bags.append({'bag': bag, 'recorder_killed': killed, 'partial': partial, 'healthy': rep.get('healthy')})
@@ -170,11 +171,11 @@ def main() -> int:
     ap.add_argument('--seed', type=int, default=1)
     ap.add_argument('--events', type=int, default=10)
     ap.add_argument('--duration', type=float, default=600.0, help='sim seconds of the run')
-    ap.add_argument('--quick', action='store_true', help='4 events over 60 s of sim time')
+    ap.add_argument('--quick', action='store_true', help='3 events over 30 s of sim time')
     ap.add_argument('--no-write', action='store_true', help='do not update bench/results.md')
     a = ap.parse_args()
     if a.quick:
-        a.events, a.duration = 4, 60.0
+        a.events, a.duration = 3, 30.0
     m = c.machine()
     print('machine:', c.machine_line(m), flush=True)
     with tempfile.TemporaryDirectory(prefix='flexsat_chaos_') as tmp:

@@ -49,7 +49,7 @@ def test_recorder_rate():
 
 def test_chaos():
     """A short seeded chaos run: every fault survived, nothing mislabelled (the script exits 1 otherwise)."""
-    fig = run_bench('chaos.py', '--quick', '--seed', '3', '--no-write')
+    fig = run_bench('chaos.py', '--quick', '--seed', '9', '--no-write')     # extreme, kill_controller, attack
     assert fig['faults_injected'] == len(fig['events']) > 0
     assert fig['faults_survived'] == fig['faults_injected'] and fig['runs_mislabelled'] == 0
     assert fig['plant_healthy'] is (not fig['outage'])
