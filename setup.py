@@ -24,7 +24,7 @@ setup(
     extras_require={
         'plot': ['matplotlib'],
         'cluster': ['dask', 'distributed'],   # flexsat campaign run --scheduler
-        'test': ['pytest', 'pytest-timeout', 'matplotlib', 'rosbags', 'mcap-ros2-support', 'dask', 'distributed'],
+        'test': ['pytest', 'pytest-timeout', 'pytest-xdist', 'matplotlib', 'rosbags', 'mcap-ros2-support', 'dask', 'distributed'],
     },
     zip_safe=True,
     maintainer='flexsat_ros developers',
