@@ -212,9 +212,9 @@ def test_controller_sigkill_and_restart(procs, ros, tmp_path):
     assert status['timeouts'] >= 5 and 'controller stopped answering' in status['reasons'], status
     torques = loop.torque.by_stamp()
     after = [t for t in torques if t > last_before]
-    # Every sample after the outage was answered by the new controller (none timed out but the gap).
+    # The new controller answered up to the last sample, and the loop resumed after the gap. (Counting
+    # our inbox's torques is no measure: it may miss the new publisher's first ones before it matched.)
     assert max(torques) == (K - 1) * T
-    assert len(after) + status['timeouts'] >= K - last_before // T - 1
     assert status['timeouts'] < K - kill_at, 'the loop never resumed'
     X, u = truth_of(loop.truth, values)
     assert np.all(np.isfinite(X))

@@ -185,13 +185,14 @@ def test_regress_applies_two_live_gain_changes_at_their_samples(procs, ros, tmp_
             ros.wait_for(lambda: meas.snapshot() and m.to_ns(meas.snapshot()[-1].header.stamp) >= at * 1e9,
                          60, f'sim time {at} s')
             assert ros.set('controller', name, value).successful
-    bag = fly(procs, tmp_path, 'live', 4.0, change_gains, subscribers=3)
+    # 30 s of sim time (2-3 s of wall time): room for a loaded test executor to make both changes mid-run.
+    bag = fly(procs, tmp_path, 'live', 30.0, change_gains, subscribers=3)
     capsys.readouterr()
     assert cli.main(['regress', str(bag), '--json']) == 0
     out = json.loads(capsys.readouterr().out)
     print(out)
     assert out['parameter_changes'] == 2 and out['max_abs_deviation'] == 0.0
-    assert out['samples'] == 400 and not out['partial']
+    assert out['samples'] == 3000 and not out['partial']
 
 
 def test_interrupted_run_is_partial(procs, tmp_path, capsys):
