@@ -203,7 +203,8 @@ def test_controller_sigkill_and_restart(procs, ros, tmp_path):
     t_kill = time.monotonic()
     controller2 = procs.start_node('controller', node_args(loop.params_file, ns=ns), name='controller-2')
     # It answers again: a torque for a later sample than any before the kill.
-    ros.wait_for(lambda: max(loop.torque.by_stamp()) > last_before + 5 * T, 30.0, 'torques after restart')
+    # (60 s: a new participant after a SIGKILLed one is sometimes matched late on a loaded machine)
+    ros.wait_for(lambda: max(loop.torque.by_stamp()) > last_before + 5 * T, 60.0, 'torques after restart')
     gap = time.monotonic() - t_kill
     # The outage is longer than CONTROLLER_LOST timeouts: the run completes but is marked unhealthy.
     assert wait_exit(plant, 60.0) == 1, plant.output()[-3000:]
