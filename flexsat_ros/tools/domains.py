@@ -7,6 +7,7 @@ domain, discovery limited to this host, unbuffered output. Pure standard library
 """
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import random
@@ -14,7 +15,7 @@ import sys
 import tempfile
 from typing import Iterable, Mapping
 
-__all__ = ['DOMAIN_IDS', 'DomainLease', 'claim_domain_id', 'domain_lock_dir', 'ros_env']
+__all__ = ['DOMAIN_IDS', 'DomainLease', 'claim_domain_id', 'domain_lock_dir', 'ros_env', 'environ']
 
 #: Domain ids handed out.  Fast DDS/Cyclone map a domain to UDP ports 7400 + 250 * id + ...;
 #: ids above ~101 collide with Linux's ephemeral port range, and 0 is everybody's default.
@@ -132,3 +133,22 @@ def ros_env(domain_id: int, base: Mapping[str, str] | None = None, *,
     if log_dir is not None:
         env['ROS_LOG_DIR'] = str(log_dir)
     return env
+
+
+@contextlib.contextmanager
+def environ(changes: Mapping[str, str], remove: Iterable[str] = (), restore: Iterable[str] = ()):
+    """This process's os.environ with ``changes`` set and ``remove`` unset inside the block; those keys
+    and ``restore`` (keys the block may set itself) are as they were after it."""
+    keys = {*changes, *remove, *restore}
+    saved = {k: os.environ.get(k) for k in keys}
+    os.environ.update(changes)
+    for k in remove:
+        os.environ.pop(k, None)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v

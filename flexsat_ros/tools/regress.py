@@ -41,6 +41,7 @@ from .. import params
 from ..bag import BagError
 from ..bag import run as bag_run
 from ..nodes.qos import LOOP_QOS
+from .domains import environ
 from .processes import ProcessSet, claim_domain_id, ros_env
 
 RESEND_PERIOD = 0.2       # s (wall) before an unanswered sample is sent again
@@ -196,21 +197,10 @@ def regress(bag_dir, params_file: str | None = None, assignments=(), *,
 def _ros_environment(domain_id: int):
     """This process's environment set to the regress domain (localhost discovery), restored after."""
     from ..nodes.fastdds import use_fastdds_profile
-    saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
-                                            'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS',
-                                            'FASTRTPS_DEFAULT_PROFILES_FILE')}
-    os.environ.update(ros_env(domain_id, base={}))
-    for k in ('ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS'):
-        os.environ.pop(k, None)
-    use_fastdds_profile()   # announce every 0.2 s: the controller hears us at once
-    try:
+    with environ(ros_env(domain_id, base={}), remove=('ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS'),
+                 restore=('FASTRTPS_DEFAULT_PROFILES_FILE',)):
+        use_fastdds_profile()   # announce every 0.2 s: the controller hears us at once
         yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 class _Driver:

@@ -21,6 +21,7 @@ import yaml
 
 from .. import interface, params
 from . import netns
+from .domains import environ
 from .processes import ProcessSet, claim_domain_id, node_command, ros_env
 
 RECORDER_READY = 'recording'
@@ -64,21 +65,6 @@ def default_bag_dir(case: str, root: str = 'bags') -> str:
     return os.path.join(root, f'{case}_{stamp}')
 
 
-@contextlib.contextmanager
-def _environ(changes: dict):
-    """os.environ with ``changes`` inside the block, as it was after."""
-    saved = {k: os.environ.get(k) for k in changes}
-    os.environ.update(changes)
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 class Progress:
     """Watches /diagnostics in this process (its own rclpy context): keeps each node's last status
     (interface.status_values) and prints one progress line from the plant's."""
@@ -98,7 +84,7 @@ class Progress:
         # The run's isolation (domain None: this process's environment is the run's) holds while the
         # participant is made; os.environ is then as it was, so a caller flying several runs in one
         # process (tests, campaigns) keeps its own domain.
-        with _environ({} if domain_id is None else ros_env(domain_id, base={})):
+        with environ({} if domain_id is None else ros_env(domain_id, base={})):
             rclpy.init(context=self.context, args=[], signal_handler_options=SignalHandlerOptions.NO)
             self.node = rclpy.create_node('flexsat_sil', context=self.context,
                                           enable_rosout=False, start_parameter_services=False)
