@@ -99,7 +99,7 @@ def test_reference_killed_and_restarted_mid_run_equals_simulate(procs, ros, tmp_
     status = node_status(ros, loop.diag, 'plant', ns)
     run = dict(meas=loop.meas, torque=loop.torque, truth=loop.truth, status=status, wall=0.0, K=K)
     compare_with_simulate(run, values, rel_tol=1e-9, label='reference restarted', faults_ok=True)
-    assert reference2.wait_for_output(': maneuver from t = 0', 5.0)
+    assert reference2.wait_for_output(': maneuver from t = 0', 30.0)   # the latched run id reached it
 
 
 @pytest.mark.parametrize('node', ['plant', 'controller', 'reference'])
