@@ -66,7 +66,8 @@ def test_two_spacecraft_in_namespaces_fly_their_own_parameters(procs, tmp_path):
         loop = {t for t in info.topics if t not in ('/diagnostics', '/rosout', '/parameter_events')}
         expected = {f'/{ns}/{t.name.lstrip("/")}' for t in (*interface.LOOP_TOPICS, interface.RUN)}
         assert loop == expected, f'{ns} bag topics {sorted(info.topics)}'
-        assert info.topics[f'/{ns}/flexsat/torque'].message_count == 50
+        # >= : a resent sample is answered again; the load below compares the 50 distinct samples
+        assert info.topics[f'/{ns}/flexsat/torque'].message_count >= 50
         recorded, _ = bag_run.load(str(tmp_path / ns))
         offline = report.from_loop(simulate(values))
         np.testing.assert_allclose(recorded.ky_hat, offline.ky_hat, rtol=1e-9, err_msg=ns)
