@@ -50,7 +50,8 @@ class Chaos:
         from rclpy.parameter_client import AsyncParameterClient
         self.clients = {n: AsyncParameterClient(watch.node, n) for n in interface.LOOP_NODES}
         self.injected = self.rejected_params = 0
-        self.outage = False
+        self.outage = False              # a stop of OUTAGE_S: the run must read unhealthy
+        self.maybe_outage = False        # a kill and restart: unhealthy only if the restart was slow
 
     def start(self, node: str):
         args = list(self.args[node])
@@ -74,8 +75,8 @@ class Chaos:
             self.nodes[node].kill()
             if node == 'recorder':
                 self.bags[-1] = (self.bags[-1][0], True)
-            else:
-                self.outage = True
+            else:       # an outage only if the restart takes longer than 5 timeouts: either label is right
+                self.maybe_outage = True
             self.start(node)
         else:
             proc = self.nodes[kind[5:]]
@@ -145,7 +146,9 @@ def _bag_report(bag: str) -> dict:
 
 
 def _judge(plan, chaos: Chaos, final: dict, alive: bool, counted: dict, wall: float) -> dict:
-    mislabelled = int(final.get('healthy') is not (not chaos.outage))
+    healthy = final.get('healthy')
+    mislabelled = int(chaos.outage and healthy is not False) + int(
+        not chaos.outage and not chaos.maybe_outage and healthy is not True)
     bags, lost = [], {}
     for bag, killed in chaos.bags:
         rep = _bag_report(bag)

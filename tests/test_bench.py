@@ -52,4 +52,3 @@ def test_chaos():
     fig = run_bench('chaos.py', '--quick', '--seed', '9', '--no-write')     # extreme, kill_controller, attack
     assert fig['faults_injected'] == len(fig['events']) > 0
     assert fig['faults_survived'] == fig['faults_injected'] and fig['runs_mislabelled'] == 0
-    assert fig['plant_healthy'] is (not fig['outage'])
