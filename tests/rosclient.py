@@ -15,6 +15,7 @@ The ``ros`` fixture (import it into a test module) gives a started client and cl
 """
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -75,11 +76,12 @@ class Inbox:
         with self.client._cond:
             return len(self.msgs)
 
-    def by_stamp(self) -> dict[int, Any]:
-        """The first message of each header stamp (integer ns)."""
+    def by_stamp(self, keep=None) -> dict[int, Any]:
+        """The first message of each header stamp (integer ns), of those ``keep(msg)`` accepts if given."""
         out: dict[int, Any] = {}
         for msg in self.snapshot():
-            out.setdefault(m.to_ns(msg.header.stamp), msg)
+            if keep is None or keep(msg):
+                out.setdefault(m.to_ns(msg.header.stamp), msg)
         return out
 
     def wait_stamp(self, t_ns: int, timeout: float = DEFAULT_TIMEOUT):
@@ -400,7 +402,10 @@ def compare_with_simulate(run: dict, values: dict, rel_tol: float = 1e-9, label:
     assert status['cycles'] == K and status['done'] is True, status
     assert status['timeouts'] == 0 and (faults_ok or not any(k.startswith('fault.') for k in status)), status
 
-    torques = run['torque'].by_stamp()
+    # A rogue's torque (tests/test_fault_injection.py) may reach us before the controller's: keep the
+    # well-formed ones, which are the controller's.
+    torques = run['torque'].by_stamp(
+        keep=lambda msg: math.isfinite(msg.wrench.torque.z) and msg.header.frame_id == m.BODY_FRAME)
     assert sorted(torques) == [k * T for k in range(K)], 'torque stamps are not t_0..t_(K-1)'
     u_ros = np.array([torques[k * T].wrench.torque.z for k in range(K)])
 

@@ -48,6 +48,7 @@ from .spin import run_node
 
 RESEND_PERIOD = 0.1     # s (wall), lockstep
 HOLD_BINS = 10          # realtime torque-arrival resolution per period
+WAITING_LOG_PERIOD = 10.0   # s (wall) between logs of what the start still waits for
 CONTROLLER_LOST = 5     # consecutive timeouts that mean the controller stopped answering
 # s: the first sample of a run started by its peers waits this long for its answer at least: the plant
 # sees the controller's reader before the controller has necessarily matched the plant's writer.
@@ -91,6 +92,7 @@ class PlantNode(Node):
         self.rt_options: list[str] = []    # realtime options applied or refused, as reported
         self.rate_warning = ''             # the last 'does not hold the rate' warning
         self.create_timer(STATUS_PERIOD, self.publish_status, clock=WALL_CLOCK)
+        self._next_waiting_log = time.monotonic() + WAITING_LOG_PERIOD
         self._start_timer = self.create_timer(0.05, self._try_start)
         self.get_logger().info(
             f'N = {self.N}, {self.values["rate_hz"]:g} Hz, {self.values["duration"]:g} s, {self.mode}; '
@@ -106,22 +108,34 @@ class PlantNode(Node):
         ns = self.get_namespace()
         return any(i.node_name == node_name and i.node_namespace == ns for i in infos)
 
-    def _peers_ready(self) -> bool:
-        v = self.values
-        if self.pub_meas.get_subscription_count() < v['min_subscribers']:
-            return False
-        torque, meas = self.resolve_topic_name(m.TORQUE.name), self.resolve_topic_name(m.MEASUREMENT.name)
+    def _missing_peers(self) -> list[str]:
+        """What the start still waits for (empty: start)."""
+        v, missing = self.values, []
+        meas = self.resolve_topic_name(m.MEASUREMENT.name)
+        have = self.pub_meas.get_subscription_count()
+        if have < v['min_subscribers']:
+            missing.append(f'{have} of {v["min_subscribers"]} measurement subscriber(s)')
         # The torque may come from the controller or from a link node in between (nodes/link.py).
-        if self.count_publishers(torque) < 1 or v['controller_node'] and not self._has_endpoint(
+        if self.count_publishers(self.resolve_topic_name(m.TORQUE.name)) < 1:
+            missing.append('a torque publisher')
+        if v['controller_node'] and not self._has_endpoint(
                 self.get_subscriptions_info_by_topic(meas), v['controller_node']):
-            return False
-        return not v['reference_node'] or self._has_endpoint(
-            self.get_subscriptions_info_by_topic(self.resolve_topic_name(m.CLOCK.name)), v['reference_node'])
+            missing.append(f'node {v["controller_node"]!r}')
+        if v['reference_node'] and not self._has_endpoint(
+                self.get_subscriptions_info_by_topic(self.resolve_topic_name(m.CLOCK.name)), v['reference_node']):
+            missing.append(f'node {v["reference_node"]!r}')
+        return missing
 
     def _try_start(self):
-        if not self.started and self._peers_ready():
+        if self.started:
+            return
+        missing = self._missing_peers()
+        if not missing:
             self._by_peers = True
             self._start()
+        elif time.monotonic() >= self._next_waiting_log:
+            self._next_waiting_log += WAITING_LOG_PERIOD
+            self.get_logger().info(f'still waiting for {", ".join(missing)}')
 
     def _on_start(self, request, response):
         """~/start: begin now, without waiting for peers."""

@@ -13,6 +13,7 @@ import contextlib
 import datetime
 import json
 import os
+import re
 import sys
 import tempfile
 import time
@@ -27,7 +28,8 @@ from .processes import ProcessSet, claim_domain_id, node_command, ros_env
 RECORDER_READY = 'recording'
 RUN_KEYS = ('cycles', 'real_time_factor', 'wall_time', 'timeouts', 'resends', 'missed_deadlines', 'clamped',
             'healthy', 'reasons')
-START_TIMEOUT = 30.0      # s for a node to come up
+START_TIMEOUT = 60.0      # s for a node to come up, and for the plant to find its peers
+PLANT_STARTED = re.compile(r'\] run [0-9a-f]+ started')
 
 
 class SilError(Exception):
@@ -211,8 +213,13 @@ def _starter(procs: ProcessSet, hosts, duration: float):
 
 def _fly(procs: ProcessSet, plant, watch) -> dict:
     """Wait for the plant's end; its final status and every node's reasons, from /diagnostics."""
+    start_by, started = time.monotonic() + START_TIMEOUT, False
     while plant.running:
         watch.poll() if isinstance(watch, Progress) else time.sleep(0.2)
+        if not started:
+            started = PLANT_STARTED.search(plant.output()) is not None
+            if not started and time.monotonic() > start_by:
+                raise SilError(f'the plant did not start within {START_TIMEOUT:g} s: {_tail(plant.output(), 2)}')
         for proc in procs.exited():
             if proc is not plant and proc is not watch:
                 raise SilError(f'{proc.name} exited with status {proc.returncode}: {_tail(proc.output())}')
