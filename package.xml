@@ -20,6 +20,7 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>mcap</exec_depend>
+  <exec_depend>python3-hdrhistogram-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

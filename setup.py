@@ -19,7 +19,7 @@ setup(
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
     ],
     python_requires='>=3.10',
-    install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'mcap',
+    install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'mcap', 'hdrhistogram',
                       'pyarrow', 'tqdm', 'matplotlib'],   # pyarrow, tqdm, matplotlib: flexsat campaign
     extras_require={
         'plot': ['matplotlib'],

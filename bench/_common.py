@@ -114,16 +114,6 @@ def ctx_switches(pid: int) -> int | None:
     return total
 
 
-def set_fifo(pid: int, priority: int) -> None:
-    """SCHED_FIFO at ``priority`` for every thread of ``pid`` (root only; threads started later keep
-    the default policy unless they inherit it)."""
-    for tid in os.listdir(f'/proc/{pid}/task'):
-        try:
-            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
-        except (ProcessLookupError, PermissionError):
-            pass
-
-
 def machine_busy_s() -> tuple[float, float]:
     """(busy, total) CPU seconds of the whole machine since boot, from /proc/stat (all cores)."""
     with open('/proc/stat') as f:

@@ -50,8 +50,8 @@ def fly(values: dict, *, record: bool, env: dict, repo: Path, work: Path, timeou
     """One lockstep run of the node processes; returns cycle time, RTF, CPU and bag figures.
 
     ``node_extra``: {node: [extra ROS args]}; ``skip_nodes``: loop nodes not to start (experiments with
-    a modified copy of the package, ``repo``); ``rt_priority``: put every thread of every node under
-    SCHED_FIFO at that priority once the plant has started (needs root)."""
+    a modified copy of the package, ``repo``); ``rt_priority``: every node starts under ``chrt -f
+    rt_priority`` (SCHED_FIFO for all its threads; needs root or CAP_SYS_NICE)."""
     work.mkdir(parents=True, exist_ok=True)
     run_file = work / 'run_params.yaml'
     run_file.write_text(params_yaml(values))
@@ -61,7 +61,8 @@ def fly(values: dict, *, record: bool, env: dict, repo: Path, work: Path, timeou
     with ProcessSet(env=env, log_dir=work / 'logs', stop_timeout=5.0) as procs:
         def start(name, args):
             args = [*args, *(node_extra or {}).get(name, [])]
-            return procs.start(node_command(name, args), name=name, cwd=str(repo))
+            chrt = ['chrt', '-f', str(rt_priority)] if rt_priority else []
+            return procs.start([*chrt, *node_command(name, args)], name=name, cwd=str(repo))
         nodes = {}
         if record:
             nodes['recorder'] = start('recorder', [*node_args, '-p', f'bag:={bag_dir}',
@@ -78,9 +79,6 @@ def fly(values: dict, *, record: bool, env: dict, repo: Path, work: Path, timeou
                                                  *(x for p in peers for x in ('-p', p))])
         if not plant.wait_for_output(' started', 60):
             raise RuntimeError(f'plant did not start:\n{plant.output()[-2000:]}')
-        if rt_priority:
-            for p in nodes.values():
-                c.set_fifo(p.pid, rt_priority)
         meter = c.CpuMeter({n: p.pid for n, p in nodes.items()})
         spy_exe = shutil.which('py-spy') or str(Path(sys.executable).parent / 'py-spy')
         if profile and not os.path.exists(spy_exe):

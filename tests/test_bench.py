@@ -34,7 +34,10 @@ def test_sil_loop():
 
 def test_realtime():
     fig = run_bench('realtime.py', '--quick', '--no-write')
-    assert fig['100hz_without_recorder']['cycles'] > 0 and 'met' in fig
+    run = fig['100hz_without_recorder_with_options']
+    assert run['cycles'] > 0 and 'met' in fig
+    assert run['gc_collections'] == 0, 'realtime_freeze_gc left the collector on'
+    assert 0 < run['wake_late_p50_us'] <= run['wake_late_p99_us'] <= run['wake_late_max_us']
 
 
 def test_sim_offline():

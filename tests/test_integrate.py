@@ -235,3 +235,21 @@ def test_a1_converges_in_the_number_of_modes():
     # the residual vibration at 200 s is small and agrees to about 3 % (it is what converges slowest)
     assert m[10]['final_tip_deflection'] == pytest.approx(m[20]['final_tip_deflection'], rel=0.01)
     assert m[5]['final_tip_deflection'] == pytest.approx(m[20]['final_tip_deflection'], rel=0.05)
+
+
+def test_realtime_period_with_an_arrival_matches_radau():
+    """update_binned (realtime): a period without an arrival is update() to the bit; one with a torque
+    change after 3 of 10 bins integrates the two intervals, as Radau does with each torque held."""
+    from flexsat_ros.model.config import plant_config
+    from flexsat_ros.model.loop import PlantModel
+    values = dict(DEFAULTS, disturbance_enabled=False)
+    a, b = PlantModel(plant_config(values)), PlantModel(plant_config(values))
+    a.X = b.X = excited_state(a.N)
+    a.update(0, 40.0)
+    b.update_binned(0, [40.0] * 10)
+    assert np.array_equal(a.X, b.X)
+    x0, T = b.X.copy(), b.T_ns * 1e-9
+    b.update_binned(b.t_ns, [40.0] * 3 + [-25.0] * 7)
+    ref = radau_reference(b.sc, radau_reference(b.sc, x0[:-1], [40.0], 0.3 * T), [-25.0], 0.7 * T)
+    scale = np.abs(x0[:-1]) + np.abs(ref) + 1e-12
+    assert np.max(np.abs(b.X[:-1] - ref) / scale) < 1e-7

@@ -10,6 +10,7 @@ Plant, law and generator share one shape: ``reset()``, and ``update(t_ns, ...)``
 """
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -45,7 +46,7 @@ class PlantModel:
         self.disturbance_enabled = cfg.disturbance_enabled
         self.actuator_torque_limit = cfg.actuator_torque_limit
         self.tip_bound = cfg.validity_tip_ratio * cfg.spacecraft.Lb
-        self._binned: dict[int, PlantIntegrator] = {}
+        self._binned: dict[tuple[int, int], PlantIntegrator] = {}
         self.delay_periods, f_ns = divmod(int(round(cfg.torque_delay * 1e9)), self.T_ns)
         self._split = None
         if f_ns:
@@ -96,15 +97,22 @@ class PlantModel:
         self._queue, self.u_in_force = deque(queue), in_force
         return u_a
 
+    def binned(self, parts: int, n: int) -> PlantIntegrator:
+        """The integrator over ``parts`` n-ths of a period (built once; the whole period's is the model's)."""
+        if parts == n:
+            return self.integrator
+        if (parts, n) not in self._binned:
+            self._binned[parts, n] = PlantIntegrator(
+                self.sc, self.T_ns * 1e-9 * parts / n, self.cfg.tau_d,
+                substeps=max(1, math.ceil(self.integrator.substeps * parts / n)))
+        return self._binned[parts, n]
+
     def update_binned(self, t_ns: int, u_bins: list[float]) -> None:
-        """Advance one period split into len(u_bins) equal sub-intervals, each with its own torque."""
-        n = len(u_bins)
-        if n not in self._binned:
-            self._binned[n] = PlantIntegrator(self.sc, self.T_ns * 1e-9 / n, self.cfg.tau_d,
-                                              substeps=max(1, self.integrator.substeps // n))
-        integ, w, X = self._binned[n], self._w(), self.X
-        for u in u_bins:
-            X = integ.advance(X, self.actuate(u)[0], w)
+        """Advance one period split into len(u_bins) equal sub-intervals, each with its own torque; each
+        run of equal torques is integrated as one interval (a period without change as update() does)."""
+        n, w, X = len(u_bins), self._w(), self.X
+        for u, run in itertools.groupby(u_bins):
+            X = self.binned(len(list(run)), n).advance(X, self.actuate(u)[0], w)
         self._commit(t_ns, X)
 
     def _w(self) -> float:

@@ -15,14 +15,22 @@ clock_mode lockstep: publish the sample at t_k, wait for a valid torque stamped 
     sent again every ``RESEND_PERIOD`` while unanswered; after ``torque_timeout`` (for the first sample of a
     run started by its peers, at least FIRST_ANSWER_TIMEOUT) the ``timeout_action`` torque is applied.
     CONTROLLER_LOST timeouts in a row mark the run unhealthy.
-clock_mode realtime: a wall timer at rate_hz (options: SCHED_FIFO, CPU affinity, garbage collection off,
-    nodes/realtime.py; a warning with numbers when the machine does not hold the rate); each period is integrated at its end with the torques that
-    arrived in it, each in force from the first of ``HOLD_BINS`` sub-intervals after its arrival plus
-    ``torque_delay`` (one landing beyond the period's end acts in a later period).
+clock_mode realtime: t_0 is sent (and again every ``RESEND_PERIOD``) until answered or ``torque_timeout``
+    (the first answer's wait) has passed; then sample t_k belongs to the wall instant t0 + k T, t0 that
+    moment, u_0 in force from t_0. A thread of its own wakes at each
+    instant (absolute, never drifting; nodes/realtime.py, with the options SCHED_FIFO, CPU affinity and
+    garbage collection off, a calibration at the start and a warning with numbers when the machine does
+    not hold the rate) and integrates every period that has ended with the torques that arrived in it,
+    each in force from the first of ``HOLD_BINS`` sub-intervals after its arrival plus ``torque_delay``
+    (one landing beyond the period's end acts in a later period). A missed deadline: no torque for t_k
+    arrived before t_(k+1)'s instant. Torque age (arrival - the sample's instant), wake-up lateness and
+    step time are reported as p50 / p99 / max.
 The run ends at ``duration`` (exit 0), or diverged (exit 1, the reason logged and on /diagnostics).
 """
 from __future__ import annotations
 
+import sys
+import threading
 import time
 import uuid
 
@@ -43,10 +51,11 @@ from . import checks, parameters
 from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, level_of, summary
 from .faults import Faults
 from .qos import LATCHED_QOS, LOOP_QOS
-from .realtime import WATCH_WINDOW, DeadlineWatch, apply_options
+from .realtime import DeadlineWatch, Latency, Ticker, apply_options, calibrate, gc_collections
 from .spin import run_node
 
 RESEND_PERIOD = 0.1     # s (wall), lockstep
+SWITCH_INTERVAL = 1e-4  # s, realtime: longest the ticker's thread waits for the GIL (Python's default 5e-3)
 HOLD_BINS = 10          # realtime torque-arrival resolution per period
 WAITING_LOG_PERIOD = 10.0   # s (wall) between logs of what the start still waits for
 CONTROLLER_LOST = 5     # consecutive timeouts that mean the controller stopped answering
@@ -88,7 +97,11 @@ class PlantNode(Node):
         self._lost_in_row = 0
         self._by_peers = False
         self._wall0 = None
-        self.ages: list[float] = []
+        self._lock = threading.RLock()     # realtime: the ticker's thread and the executor's
+        self._ticker = None
+        self.ages = Latency()              # realtime: torque arrival - its sample's wall instant
+        self.wake_late = Latency()         # realtime: period step - the period's end instant
+        self.step_time = Latency()         # realtime: wall time of one period's step and publishing
         self.rt_options: list[str] = []    # realtime options applied or refused, as reported
         self.rate_warning = ''             # the last 'does not hold the rate' warning
         self.create_timer(STATUS_PERIOD, self.publish_status, clock=WALL_CLOCK)
@@ -161,12 +174,12 @@ class PlantNode(Node):
     # --- publishing --------------------------------------------------------------------------------
     def _send_sample(self):
         t = self.model.t_ns
+        self._publish_clock(t)      # first: the reference's v(t_k) has the longer way to the controller
         meas = self._meas
         m.set_stamp(meas.header.stamp, t)
         meas.position[0], meas.velocity[0] = self.model.measurement()
         self.pub_meas.publish(meas)
         self.counts['published_measurement'] += 1
-        self._publish_clock(t)
         self._sent_wall = self._resent_wall = time.monotonic()
 
     def _publish_clock(self, t_ns: int):
@@ -185,6 +198,10 @@ class PlantNode(Node):
 
     # --- lockstep ----------------------------------------------------------------------------------
     def _on_torque(self, msg: WrenchStamped):
+        with self._lock:
+            self._take_torque(msg)
+
+    def _take_torque(self, msg: WrenchStamped):
         if not self.started or self.done:
             return
         try:
@@ -197,10 +214,7 @@ class PlantNode(Node):
             return
         self.faults.clear('stale')
         if self.mode == 'realtime':
-            self._answered = True
-            self.ages.append(time.monotonic() - self._tick_wall)
-            delay = self.ages[-1] + self.values['torque_delay']     # the measured latency adds to it
-            self._arrivals.append((delay / (self.model.T_ns * 1e-9), u))
+            self._on_torque_realtime(u)
             return
         try:
             self._advance(u)
@@ -266,32 +280,85 @@ class PlantNode(Node):
 
     # --- realtime ----------------------------------------------------------------------------------
     def _start_realtime(self):
-        v = self.values
+        v, T = self.values, self.model.T_ns * 1e-9
         for applied, text in apply_options(v['realtime_priority'], v['realtime_cpus'], v['realtime_freeze_gc']):
             (self.get_logger().info if applied else self.get_logger().error)(text)
             self.rt_options.append(text)
+        # Every sub-interval's integrator built now, not in a period; calibrated: a period with one arrival.
+        parts = [self.model.binned(r, HOLD_BINS) for r in range(1, HOLD_BINS + 1)]
+        head, tail, X = parts[HOLD_BINS // 2 - 1], parts[HOLD_BINS - HOLD_BINS // 2 - 1], self.model.X
+        cal = calibrate(lambda: tail.advance(head.advance(X, 0.0), 0.0), T)
+        (self.get_logger().warning if cal.too_slow else self.get_logger().info)(cal.text(v['rate_hz']))
+        if cal.too_slow:
+            self.rate_warning = cal.text(v['rate_hz'])
         self._watch = DeadlineWatch(v['rate_hz'])
         self._arrivals: list[tuple[float, float]] = []   # (periods after t_k it acts, torque)
-        self._answered = False
-        self._tick_wall = time.monotonic()
-        self.create_timer(self.model.T_ns * 1e-9, self._tick)
+        self._answered = self._in_time = False
+        # The wall clock starts with t_0's answer (sent again until then), so a controller still matching the
+        # plant's writer does not cost the first deadline; without an answer it starts after the timeout.
+        first = max(v['torque_timeout'], FIRST_ANSWER_TIMEOUT if self._by_peers else 0.0)
+        self._first_by = time.monotonic() + first
+        self._first_timer = self.create_timer(RESEND_PERIOD, self._await_first, clock=WALL_CLOCK)
 
-    def _tick(self):
-        if self.done:
+    def _await_first(self):
+        with self._lock:
+            if self._ticker is not None or self.done:
+                return
+            if time.monotonic() >= self._first_by:
+                self.counts['timeouts'] += 1
+                self.faults.report('timeout', 'no torque for t = 0 within the timeout: the clock starts without it')
+                self._begin_clock()
+            else:
+                self.counts['resends'] += 1
+                self._send_sample()
+
+    def _begin_clock(self):
+        self._first_timer.cancel()
+        self._gc0 = gc_collections()
+        # Python hands the GIL over every switch interval (5 ms by default); the wake-up waits at most this.
+        sys.setswitchinterval(SWITCH_INTERVAL)
+        self._ticker = Ticker(self.model.T_ns * 1e-9, self._tick, self._fail)
+
+    def _instant(self, k: int) -> float:
+        """Wall (monotonic) instant of sample t_k."""
+        return self._ticker.instant(k)
+
+    def _on_torque_realtime(self, u: float):
+        if self._ticker is None:        # t_0's answer: in force from t_0, the clock starts now
+            self._answered = self._in_time = True
+            self._arrivals.append((self.values['torque_delay'] / (self.model.T_ns * 1e-9), u))
+            self._begin_clock()
             return
-        now = time.monotonic()
-        if not self._answered:
+        age = time.monotonic() - self._instant(self.model.k)
+        self._answered = True
+        self._in_time = age < self.model.T_ns * 1e-9
+        self.ages.record(age)
+        delay = age + self.values['torque_delay']     # the measured latency adds to it
+        self._arrivals.append((delay / (self.model.T_ns * 1e-9), u))
+
+    def _tick(self, now: float):
+        """On the ticker's thread: step every period whose end has passed."""
+        with self._lock:
+            while not self.done and now >= self._instant(self.model.k + 1):
+                self._step_period(now)
+            if self.done:
+                self._ticker.stop()
+
+    def _step_period(self, now: float):
+        """Integrate [t_k, t_(k+1)) with the torques that arrived in it; publish t_(k+1)."""
+        begun = time.monotonic()
+        self.wake_late.record(now - self._instant(self.model.k + 1))
+        if not self._in_time:
             self.counts['missed_deadlines'] += 1
             self.faults.report('deadline', 'torque missed its deadline: previous torque held')
         else:
             self.faults.clear('deadline')
-        warning = self._watch.tick(not self._answered,
-                                   lambda: float(np.median(self.ages[-WATCH_WINDOW:])) * 1e6 if self.ages else None)
+        warning = self._watch.tick(not self._in_time, self.ages.recent_median_us)
         if warning:
             self.get_logger().warning(warning)
             self.rate_warning = warning
         X0, t0 = self.model.X, self.model.t_ns
-        # Torques taking effect after this period's end (torque_delay) carry over to the next.
+        # Torques taking effect after this period's end (late, or torque_delay) carry over to the next.
         due = [(f, u) for f, u in self._arrivals if f < 1.0]
         later = [(f - 1.0, u) for f, u in self._arrivals if f >= 1.0]
         u_bins = bin_arrivals(self.u_applied, due, HOLD_BINS)
@@ -301,9 +368,9 @@ class PlantNode(Node):
             self._fail(exc)
             return
         self.u_applied = u_bins[-1]
-        self._arrivals, self._answered = later, False
-        self._tick_wall = now
+        self._arrivals, self._answered, self._in_time = later, False, False
         self._after_step(t0, X0, u_bins[0])
+        self.step_time.record(time.monotonic() - begun)
 
     # --- end and status ----------------------------------------------------------------------------
     def _finish(self):
@@ -326,9 +393,11 @@ class PlantNode(Node):
 
     def on_exit(self, interrupted: bool = False):
         """A final status and summary; let the last messages leave before the participant goes."""
+        if self._ticker is not None:
+            self._ticker.stop()
         if not self.done:
-            self.publish_status('interrupted')
-            self.get_logger().info(summary('run interrupted', self.status()))
+            self.publish_status('interrupted', final=True)
+            self.get_logger().info(summary('run interrupted', self.status(final=True)))
         for pub in (self.pub_truth, self.pub_clock, self.status_pub.publisher):
             pub.wait_for_all_acked(Duration(seconds=2.0))
 
@@ -336,7 +405,9 @@ class PlantNode(Node):
     def exit_status(self) -> int:
         return 1 if self.errors else 0
 
-    def status(self) -> dict:
+    def status(self, final: bool = False) -> dict:
+        """The run's counts and figures; latency percentiles (milliseconds to compute) only when ``final``
+        or done, so the periodic status costs a cycle nothing (the maxima are always there)."""
         wall = time.monotonic() - self._wall0 if self._wall0 else 0.0
         sim = self.model.t_ns * 1e-9
         s = dict(self.counts, **self.faults.values(), sim_time=round(sim, 9), wall_time=round(wall, 6),
@@ -346,17 +417,20 @@ class PlantNode(Node):
             s['realtime_options'] = '; '.join(self.rt_options)
         if self.rate_warning:
             s['rate_warning'] = self.rate_warning
-        if self.ages:
-            a = np.array(self.ages) * 1e6
-            s.update(torque_age_p50_us=round(float(np.percentile(a, 50)), 1),
-                     torque_age_p99_us=round(float(np.percentile(a, 99)), 1),
-                     torque_age_max_us=round(float(a.max()), 1))
+        for key, series in (('torque_age', self.ages), ('wake_late', self.wake_late), ('step', self.step_time)):
+            s.update(series.summary(key, percentiles=final or self.done))
+        if self.mode == 'realtime' and self.started:
+            s['gc_collections'] = gc_collections() - self._gc0
         return s
 
-    def publish_status(self, message: str | None = None):
+    def publish_status(self, message: str | None = None, final: bool = False):
+        with self._lock:
+            self._publish_status(message, final)
+
+    def _publish_status(self, message: str | None, final: bool):
         if message is None:
             message = 'done' if self.done else ('running' if self.started else 'waiting')
-        values = self.status()
+        values = self.status(final)
         if self.errors:
             values['reasons'] = '; '.join(self.errors)
             message = self.errors[-1] if self.failed else message

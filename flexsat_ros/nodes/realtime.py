@@ -2,17 +2,29 @@
 
 The options act on this process when the run starts: garbage collection frozen and off (no collection
 pause inside a cycle), SCHED_FIFO at a priority, CPU affinity. Each is reported: applied, or refused with
-the reason (SCHED_FIFO needs root or CAP_SYS_NICE). DeadlineWatch says, with numbers, when the machine
-does not hold the asked rate, rather than letting the run degrade silently.
+the reason (SCHED_FIFO needs root or CAP_SYS_NICE). Whether the machine holds the asked rate is said
+with numbers, at the start from a short calibration and during the run by DeadlineWatch, rather than
+letting the run degrade silently. Latencies are kept as HdrHistograms: fixed memory however long the run.
 """
 from __future__ import annotations
 
 import gc
+import math
 import os
+import threading
+import time
 from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from hdrh.histogram import HdrHistogram
 
 WATCH_WINDOW = 100       # ticks over which missed deadlines are counted
 WATCH_LIMIT = 0.05       # a larger share missed: the machine does not hold the rate
+CALIBRATION_STEPS = 50   # model steps timed at the start
+CALIBRATION_WAKES = 20   # short sleeps timed at the start
+CALIBRATION_LIMIT = 0.5  # plant step + wake-up overshoot above this share of the period: too slow
+HIGHEST_US = 3_600_000_000   # latencies recorded up to 1 h, 3 significant digits
 
 
 def apply_options(priority: int, cpus: str, freeze_gc: bool) -> list[tuple[bool, str]]:
@@ -38,6 +50,110 @@ def apply_options(priority: int, cpus: str, freeze_gc: bool) -> list[tuple[bool,
             out.append((False, f'SCHED_FIFO priority {priority} refused: {exc.strerror} '
                                '(needs root or CAP_SYS_NICE; e.g. run the plant under chrt -f)'))
     return out
+
+
+def gc_collections() -> int:
+    """Garbage collections of this process so far, all generations."""
+    return sum(g['collections'] for g in gc.get_stats())
+
+
+@dataclass(frozen=True)
+class Calibration:
+    step_us: float           # median wall time of one plant step (integration of a period)
+    wake_us: float           # median overshoot of a short sleep
+    period_us: float
+
+    @property
+    def share(self) -> float:
+        return (self.step_us + self.wake_us) / self.period_us
+
+    @property
+    def too_slow(self) -> bool:
+        return self.share > CALIBRATION_LIMIT
+
+    def text(self, rate_hz: float) -> str:
+        head = (f'this machine may not hold {rate_hz:g} Hz' if self.too_slow else f'calibration at {rate_hz:g} Hz')
+        return (f'{head}: a plant step takes {self.step_us:.0f} us and a wake-up overshoots by {self.wake_us:.0f} us '
+                f'(medians of {CALIBRATION_STEPS} and {CALIBRATION_WAKES}), {100 * self.share:.0f} % of the '
+                f'{self.period_us:.0f} us period before the other nodes\' share')
+
+
+def calibrate(step, period_s: float) -> Calibration:
+    """Time ``step()`` CALIBRATION_STEPS times and the overshoot of CALIBRATION_WAKES sleeps of a tenth
+    of the period (at most 1 ms)."""
+    steps = []
+    for _ in range(CALIBRATION_STEPS):
+        t = time.perf_counter()
+        step()
+        steps.append(time.perf_counter() - t)
+    nap, wakes = min(period_s / 10, 1e-3), []
+    for _ in range(CALIBRATION_WAKES):
+        t = time.perf_counter()
+        time.sleep(nap)
+        wakes.append(time.perf_counter() - t - nap)
+    return Calibration(float(np.median(steps)) * 1e6, max(float(np.median(wakes)) * 1e6, 0.0), period_s * 1e6)
+
+
+class Latency:
+    """One latency series of a run: all of it in an HdrHistogram, the last WATCH_WINDOW values as given."""
+
+    def __init__(self):
+        self.hist = HdrHistogram(1, HIGHEST_US, 3)
+        self.recent: deque = deque(maxlen=WATCH_WINDOW)
+
+    def record(self, seconds: float) -> None:
+        self.hist.record_value(min(max(int(seconds * 1e6), 1), HIGHEST_US))
+        self.recent.append(seconds)
+
+    def recent_median_us(self) -> float | None:
+        return float(np.median(self.recent)) * 1e6 if self.recent else None
+
+    def summary(self, key: str, percentiles: bool = True) -> dict:
+        """{key_p50_us, key_p99_us, key_max_us} (µs, 3 significant digits; the percentiles take ms, the
+        maximum nothing), or {} before any value."""
+        h = self.hist
+        if not h.get_total_count():
+            return {}
+        out = {}
+        if percentiles:
+            p = h.get_percentile_to_value_dict([50, 99])
+            out = {f'{key}_p50_us': p[50], f'{key}_p99_us': p[99]}
+        return {**out, f'{key}_max_us': h.get_max_value()}
+
+
+class Ticker:
+    """A thread of its own that wakes at the absolute instants ``t0 + k period`` (monotonic clock) and
+    calls ``tick(now)``; after a late wake-up (``tick`` steps every period that has ended) it sleeps to
+    the next instant still ahead, so the schedule never drifts. Started by the thread that applied the
+    options, it inherits their scheduling policy and CPUs."""
+
+    def __init__(self, period_s: float, tick, on_error):
+        self.period = period_s
+        self.t0 = time.monotonic()
+        self._tick, self._on_error = tick, on_error
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name='flexsat_realtime', daemon=True)
+        self._thread.start()
+
+    def instant(self, k: int) -> float:
+        return self.t0 + k * self.period
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            now = time.monotonic()
+            time.sleep(max(self.instant(math.floor((now - self.t0) / self.period) + 1) - now, 0.0))
+            if self._stop.is_set():
+                return
+            try:
+                self._tick(time.monotonic())
+            except Exception as exc:    # noqa: BLE001 (the run fails with the reason, never silently)
+                self._on_error(exc)
+                return
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
 
 
 class DeadlineWatch:
