@@ -226,6 +226,9 @@ TABLE: tuple[Param, ...] = (
        'write the open chunk at least this often (what a SIGKILL can lose)', 0.01, 3600.0),
     _p('qos_depth', 'recorder', 'int', 10000, '-', 'messages', 'history depth of each subscription',
        1, 1_000_000),
+    _p('niceness', 'recorder', 'int', 10, '-', '-',
+       'nice value the recorder runs at: below the loop nodes for the CPU, its queues absorb the delay '
+       '(0: as the loop)', 0, 19),
     _p('start_gate', 'recorder', 'bool', True, '-', '-',
        'subscribe to the measurement only once every other recorded loop topic has a matched publisher '
        '(so the lockstep plant cannot start before the recorder hears the whole loop)'),

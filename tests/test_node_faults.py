@@ -74,7 +74,9 @@ def test_timeouts_hold_and_zero_and_no_controller(procs, ros, tmp_path):
     torque_timeout 0.05 s: every later sample times out, the plant holds the last torque (hold) or
     applies 0 (zero), and the run ends, unhealthy: the controller stopped answering (exit 1, the reason on
     /diagnostics). /alone: no controller at all, torque_timeout 0.05 s from the start, started through
-    ~/start: every sample times out and the run still ends, unhealthy."""
+    ~/start: every sample times out and the run still ends, unhealthy. /alone_rt: the same in realtime,
+    torque_timeout 1.5 s: its status goes out while t_0 waits for an answer, the clock then starts
+    without one, every deadline is missed, and 1.5 s without a torque mark the run unhealthy."""
     n = 10
     values = dict(A1, duration=0.4, torque_timeout=20.0)
     K, T = num_samples(values), period_ns(values['rate_hz'])
@@ -93,9 +95,16 @@ def test_timeouts_hold_and_zero_and_no_controller(procs, ros, tmp_path):
         'plant', node_args(write_params(tmp_path / 'alone.yaml', alone), 'min_subscribers:=0', *NO_PEERS,
                            ns='/alone'),
         name='plant-alone')
-    ros.wait_matched(truth['alone'].sub)
-    resp = ros.call(Trigger, '/alone/plant/start', Trigger.Request())
-    assert resp.success and resp.message == 'started', resp.message
+    alone_rt = dict(values, duration=2.0, torque_timeout=1.5, clock_mode='realtime')
+    truth['alone_rt'] = ros.subscribe(JointState, topic(m.TRUTH.name, '/alone_rt'))
+    plants['alone_rt'] = procs.start_node(
+        'plant', node_args(write_params(tmp_path / 'alone_rt.yaml', alone_rt), 'min_subscribers:=0', *NO_PEERS,
+                           ns='/alone_rt'),
+        name='plant-alone_rt')
+    for ns in ('alone', 'alone_rt'):
+        ros.wait_matched(truth[ns].sub)
+        resp = ros.call(Trigger, f'/{ns}/plant/start', Trigger.Request())
+        assert resp.success and resp.message == 'started', resp.message
     for action in ('hold', 'zero'):
         # Sample n is out (so torque n - 1 has arrived) before the timeout gets short.
         ros.wait_for(lambda: n in responders[action].seen, 20.0, f'{action}: sample {n} sent')
@@ -129,6 +138,12 @@ def test_timeouts_hold_and_zero_and_no_controller(procs, ros, tmp_path):
     assert status['fault.timeout'] == K_alone and status['healthy'] is False and status['level'] == 2
     print(f'\ntimeouts: hold/zero {K - n} of {K}, alone {K_alone} of {K_alone} in '
           f'{status["wall_time"]:.2f} s')
+    rt = node_status(ros, diag, 'plant', '/alone_rt', until=lambda st: st.get('done'))
+    K_rt = num_samples(alone_rt)
+    assert rt['cycles'] == rt['missed_deadlines'] == K_rt and rt['timeouts'] == 1, rt
+    assert rt['healthy'] is False and 'controller stopped answering' in rt['reasons'], rt
+    assert rt['wall_time'] >= 1.5 + alone_rt['duration'] and 'torque_age_p50_us' not in rt, rt
+    assert 0 <= rt['wake_late_p50_us'] <= rt['wake_late_max_us'] and rt['gc_collections'] >= 0, rt
 
 
 

@@ -18,8 +18,13 @@ NAME = 'metadata.yaml'
 KEY = 'rosbag2_bagfile_information'
 
 
+# libyaml's emitter where PyYAML was built with it: the recorder rewrites metadata.yaml every flush, and the
+# pure-Python one took a sixth of its CPU in realtime runs.
+_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
+
+
 def dump(data) -> str:
-    return yaml.safe_dump(data, default_flow_style=False, sort_keys=False, allow_unicode=True)
+    return yaml.dump(data, Dumper=_DUMPER, default_flow_style=False, sort_keys=False, allow_unicode=True)
 
 
 def parse(text: str, where: str) -> dict:

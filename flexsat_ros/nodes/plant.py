@@ -14,7 +14,7 @@ clock_mode lockstep: publish the sample at t_k, wait for a valid torque stamped 
     the state non-finite or leave its validity) are counted and do not advance the sample. The sample is
     sent again every ``RESEND_PERIOD`` while unanswered; after ``torque_timeout`` (for the first sample of a
     run started by its peers, at least FIRST_ANSWER_TIMEOUT) the ``timeout_action`` torque is applied.
-    CONTROLLER_LOST timeouts in a row mark the run unhealthy.
+    CONTROLLER_LOST timeouts in a row mark the run unhealthy (in realtime: no torque for torque_timeout).
 clock_mode realtime: t_0 is sent (and again every ``RESEND_PERIOD``) until answered or ``torque_timeout``
     (the first answer's wait) has passed; then sample t_k belongs to the wall instant t0 + k T, t0 that
     moment, u_0 in force from t_0. A thread of its own wakes at each
@@ -198,10 +198,11 @@ class PlantNode(Node):
 
     # --- lockstep ----------------------------------------------------------------------------------
     def _on_torque(self, msg: WrenchStamped):
+        arrived = time.monotonic()      # before waiting for a period's step to end
         with self._lock:
-            self._take_torque(msg)
+            self._take_torque(msg, arrived)
 
-    def _take_torque(self, msg: WrenchStamped):
+    def _take_torque(self, msg: WrenchStamped, arrived: float):
         if not self.started or self.done:
             return
         try:
@@ -214,7 +215,7 @@ class PlantNode(Node):
             return
         self.faults.clear('stale')
         if self.mode == 'realtime':
-            self._on_torque_realtime(u)
+            self._on_torque_realtime(u, arrived)
             return
         try:
             self._advance(u)
@@ -317,19 +318,21 @@ class PlantNode(Node):
         self._gc0 = gc_collections()
         # Python hands the GIL over every switch interval (5 ms by default); the wake-up waits at most this.
         sys.setswitchinterval(SWITCH_INTERVAL)
+        self._last_answer, self._silent = time.monotonic(), False
         self._ticker = Ticker(self.model.T_ns * 1e-9, self._tick, self._fail)
 
     def _instant(self, k: int) -> float:
         """Wall (monotonic) instant of sample t_k."""
         return self._ticker.instant(k)
 
-    def _on_torque_realtime(self, u: float):
+    def _on_torque_realtime(self, u: float, arrived: float):
         if self._ticker is None:        # t_0's answer: in force from t_0, the clock starts now
             self._answered = self._in_time = True
             self._arrivals.append((self.values['torque_delay'] / (self.model.T_ns * 1e-9), u))
             self._begin_clock()
             return
-        age = time.monotonic() - self._instant(self.model.k)
+        age = arrived - self._instant(self.model.k)
+        self._last_answer, self._silent = arrived, False
         self._answered = True
         self._in_time = age < self.model.T_ns * 1e-9
         self.ages.record(age)
@@ -353,6 +356,11 @@ class PlantNode(Node):
             self.faults.report('deadline', 'torque missed its deadline: previous torque held')
         else:
             self.faults.clear('deadline')
+        timeout = self.values['torque_timeout']
+        if not self._silent and now - self._last_answer >= timeout:
+            self._silent = True
+            self._error(f'controller stopped answering (no torque for {timeout:g} s of wall time, '
+                        f'at t = {self.model.t_ns * 1e-9:.3f} s)')
         warning = self._watch.tick(not self._in_time, self.ages.recent_median_us)
         if warning:
             self.get_logger().warning(warning)
@@ -419,7 +427,7 @@ class PlantNode(Node):
             s['rate_warning'] = self.rate_warning
         for key, series in (('torque_age', self.ages), ('wake_late', self.wake_late), ('step', self.step_time)):
             s.update(series.summary(key, percentiles=final or self.done))
-        if self.mode == 'realtime' and self.started:
+        if self._ticker is not None:
             s['gc_collections'] = gc_collections() - self._gc0
         return s
 

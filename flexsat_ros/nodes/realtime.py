@@ -52,6 +52,17 @@ def apply_options(priority: int, cpus: str, freeze_gc: bool) -> list[tuple[bool,
     return out
 
 
+def set_niceness(niceness: int) -> None:
+    """Every thread of this process (Linux keeps the nice value per thread) at ``niceness`` at least."""
+    for tid in os.listdir('/proc/self/task'):
+        try:
+            now = os.getpriority(os.PRIO_PROCESS, int(tid))
+            if niceness > now:
+                os.setpriority(os.PRIO_PROCESS, int(tid), niceness)
+        except OSError:     # the thread has ended
+            pass
+
+
 def gc_collections() -> int:
     """Garbage collections of this process so far, all generations."""
     return sum(g['collections'] for g in gc.get_stats())

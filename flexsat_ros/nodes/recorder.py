@@ -30,7 +30,8 @@ The open chunk is written every ``flush_period`` s, so SIGKILL loses at most tha
 messages the middleware already holds are drained, the bag is finished, its path and per-topic counts
 printed. Exit status 2 for bad configuration or a write error (bag exists, disk full), 1 for a bag that
 lost messages, else 0. The executor is the SingleThreadedExecutor: the EventsExecutor gives raw messages
-without message info.
+without message info. A message's callback drains every subscription and pauses (``BATCH_PAUSE``), so the
+executor waits once per batch, not once per message.
 """
 from __future__ import annotations
 
@@ -52,6 +53,7 @@ from . import parameters
 from .fastdds import use_fastdds_profile
 from .loss import Loss
 from .raw import StartupError, message_class, type_name_of
+from .realtime import set_niceness
 from .spin import command_line, run_node
 
 #: Loop topics the start gate waits for (those of them that are recorded).
@@ -60,8 +62,11 @@ GATE_TOPICS = (m.REFERENCE.name, m.TORQUE.name, m.TRUTH.name, m.CONTROLLER_STATE
 #: its node has necessarily seen our reader; that node hears of us within our announcement period.
 GATE_SETTLE = 0.5
 LATCHED = (m.RUN.name, m.ROSOUT.name)   # publishers keep what they sent for late joiners: take it
-DRAIN_BATCH = 1000   # messages a callback takes from its subscription before yielding
-BATCH_PAUSE = 0.002  # s a callback pauses after a burst, so the next pass takes many at once
+DRAIN_BATCH = 1000   # messages taken from one subscription at a time before yielding
+# s a callback pauses after draining every subscription, so the next executor pass finds many messages
+# waiting: one SingleThreadedExecutor wait costs about 1 ms of Python here (its wait set holds every
+# subscription's event handlers), so one wait per message was most of the recorder's CPU in realtime.
+BATCH_PAUSE = 0.005
 DRAIN_IDLE = 0.2     # s after a stop signal: messages received until then are recorded
 DRAIN_MAX = 20.0     # s at most spent draining
 
@@ -70,6 +75,7 @@ class RecorderNode(Node):
     def __init__(self, *, parameter_overrides=()):
         super().__init__('recorder', parameter_overrides=list(parameter_overrides))
         v = self.values = parameters.declare(self, 'recorder')
+        set_niceness(v['niceness'])
         self.bag_dir = v['bag'] or datetime.datetime.now().strftime('flexsat_%Y%m%d-%H%M%S')
         custom = {m.BAG_RECORDER: 'flexsat_ros recorder, started '
                                   f'{datetime.datetime.now().astimezone().isoformat(timespec="seconds")}',
@@ -159,8 +165,7 @@ class RecorderNode(Node):
 
         def on_message(data, info):
             record(data, info)
-            if self.take(name, cls, record):
-                time.sleep(BATCH_PAUSE)
+            self.drain()
         self.subs[name] = self.create_subscription(
             cls, name, on_message, qos, raw=True,
             event_callbacks=SubscriptionEventCallbacks(message_lost=self._lost_callback(name)))
@@ -219,6 +224,12 @@ class RecorderNode(Node):
             if diagnostics:
                 self._on_diagnostics(data)
         return record
+
+    def drain(self) -> None:
+        """Record what waits on every subscription, then pause BATCH_PAUSE."""
+        for topic, (cls, record) in list(self._records.items()):
+            self.take(topic, cls, record)
+        time.sleep(BATCH_PAUSE)
 
     def take(self, topic: str, cls, record, until_ns: int | None = None) -> int:
         """Record what waits on the subscription (at most DRAIN_BATCH; with ``until_ns``, up to the first
