@@ -20,9 +20,6 @@ from __future__ import annotations
 
 import errno
 import os
-import signal
-import threading
-from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -30,6 +27,7 @@ from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from .. import params
+from ..signals import signals_deferred
 from . import metadata
 from .recover import finish_file, is_finished
 from .errors import BagError, BagExistsError
@@ -40,30 +38,6 @@ DEFAULT_CHUNK_SIZE = params.BY_NAME['chunk_size'].default
 COMPRESSIONS = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4, 'none': CompressionType.NONE}
 _NEVER = 1 << 62                  # the Writer's own chunk size: chunks are cut here, not by it
 _MSG_OVERHEAD = 31                # opcode, length, channel id, sequence, log and publish time
-
-
-@contextmanager
-def _signals_deferred():
-    """SIGINT/SIGTERM handlers run after the block, not inside it (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-    saved = {}
-    for s in (signal.SIGINT, signal.SIGTERM):
-        previous = signal.getsignal(s)
-        if previous is not None:
-            saved[s] = signal.signal(s, lambda n, _f: caught.append(n))
-    try:
-        yield
-    finally:
-        for s, handler in saved.items():
-            signal.signal(s, handler)
-        for n in caught:
-            if callable(saved[n]):
-                saved[n](n, None)
-            elif saved[n] == signal.SIG_DFL:
-                os.kill(os.getpid(), n)
 
 
 class _Sink:
@@ -124,12 +98,12 @@ class _File:
         self.first_log: int | None = None
         self.durable = _Durable()
         self.finished = False
-        with _signals_deferred():
+        with signals_deferred():
             self.mcap.start(profile=Profile.ROS2, library=LIBRARY)
             self.durable = _Durable(pos=self.sink.pos)
 
     def add_topic(self, t: _Topic) -> None:
-        with _signals_deferred():
+        with signals_deferred():
             if t.type_name not in self.schemas:
                 self.schemas[t.type_name] = self.mcap.register_schema(
                     t.type_name, SchemaEncoding.ROS2, t.definition)
@@ -149,13 +123,13 @@ class _File:
                 + 64 + 15 * len(self.channels))
 
     def add_metadata(self, name: str, data: dict) -> None:
-        with _signals_deferred():
+        with signals_deferred():
             self.mcap.add_metadata(name, data)
             self.durable = replace(self.durable, pos=self.sink.pos)
 
     def commit(self) -> bool:
         """The pending messages out as one chunk; the new durable state in the same deferred block."""
-        with _signals_deferred():
+        with signals_deferred():
             pending = self.pending
             if not pending:
                 return False   # topic records wait for the first chunk with a message
@@ -175,7 +149,7 @@ class _File:
             return True
 
     def finish(self, rosbag2_metadata: dict) -> None:
-        with _signals_deferred():
+        with signals_deferred():
             self.commit()
             self.mcap.add_metadata('rosbag2', rosbag2_metadata)
             self.mcap.finish()

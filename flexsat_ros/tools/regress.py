@@ -41,6 +41,7 @@ from .. import params
 from ..bag import BagError
 from ..bag import run as bag_run
 from ..nodes.qos import LOOP_QOS
+from ..signals import signals_deferred
 from .domains import environ
 from .processes import ProcessSet, claim_domain_id, ros_env
 
@@ -244,7 +245,8 @@ class _Driver:
             if time.monotonic() > deadline:
                 raise RegressError(f'controller did not come up within {START_TIMEOUT:g} s: '
                                    f'{_tail(self.ctl.output())}')
-            self.executor.spin_once(timeout_sec=0.05)
+            with signals_deferred():
+                self.executor.spin_once(timeout_sec=0.05)
 
     def send(self, t: int) -> None:
         self.pub_ref.publish(self.ref[t])
@@ -257,7 +259,8 @@ class _Driver:
         self.send(t)
         first = last = time.monotonic()
         while t not in self.answers:
-            self.executor.spin_once(timeout_sec=0.05)
+            with signals_deferred():
+                self.executor.spin_once(timeout_sec=0.05)
             now = time.monotonic()
             if t in self.answers:
                 break
@@ -313,7 +316,8 @@ def _set(executor, client, parameters: list, t: int, timeout: float) -> None:
     while not future.done():
         if time.monotonic() > deadline:
             raise RegressError(f'controller did not answer set_parameters before t = {t * 1e-9:.6f} s')
-        executor.spin_once(timeout_sec=0.05)
+        with signals_deferred():
+            executor.spin_once(timeout_sec=0.05)
     refused = [f'{p.name}: {r.reason}' for p, r in zip(parameters, future.result().results)
                if not r.successful]
     if refused:

@@ -21,6 +21,7 @@ import time
 import yaml
 
 from .. import interface, params
+from ..signals import signals_deferred
 from . import netns
 from .domains import environ
 from .processes import ProcessSet, claim_domain_id, node_command, ros_env
@@ -139,7 +140,8 @@ class Progress:
         self.stream.flush()
 
     def poll(self) -> None:
-        self.executor.spin_once(timeout_sec=0.2)
+        with signals_deferred():    # a Ctrl-C comes after the spin, as KeyboardInterrupt, not from rclpy
+            self.executor.spin_once(timeout_sec=0.2)
 
     def close(self) -> None:
         if self.stream is not None and self.last and self.stream.isatty():
