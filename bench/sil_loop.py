@@ -112,7 +112,7 @@ def fly(values: dict, *, record: bool, env: dict, repo: Path, work: Path, timeou
             if n in nodes:
                 nodes[n].stop()
         procs.stop()
-        if record and nodes['recorder'].returncode != 0:
+        if record and nodes['recorder'].returncode not in (0, 1):   # 1: a bag that lost messages (counted)
             raise RuntimeError(f'recorder exit {nodes["recorder"].returncode}:\n'
                                f'{nodes["recorder"].output()[-2000:]}')
     cycles = status.get('cycles') or 0

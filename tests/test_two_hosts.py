@@ -16,7 +16,8 @@ from flexsat_ros.tools import netns
 from flexsat_ros.tools.sil import run_sil
 from rosclient import rel_dev
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+# A run here takes about 10 s: a hang (discovery across the veth) is cut short, not left for the suite's 300 s.
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(120)]
 
 A1 = params.resolve('config/A1.yaml')
 
