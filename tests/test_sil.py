@@ -12,6 +12,7 @@ import pytest
 from flexsat_ros import bag, params
 from nominal import num_samples
 from flexsat_ros.tools.processes import ManagedProcess
+from flexsat_ros.tools.sil import PLANT_STARTED
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLI = [sys.executable, '-m', 'flexsat_ros.tools.cli']
@@ -49,6 +50,15 @@ def test_sil_summary_equals_offline_sim(lockstep_run):
         assert sil[key] == pytest.approx(sim[key], rel=1e-9, abs=1e-15), key
     assert sil['U_hat_final'] == pytest.approx(sim['U_hat_final'], rel=1e-9, abs=1e-15)
     assert sil['cycles'] == 300 and sil['timeouts'] == 0 and sil['real_time_factor'] > 0
+
+
+def test_sil_recognizes_the_plant_start_in_its_log(lockstep_run):
+    """run_sil's start deadline ends once this matches the plant's log: a run longer than the deadline
+    must not be stopped as "did not start"."""
+    sil, _ = lockstep_run
+    with open(os.path.join(sil['logs'], 'plant.log'), encoding='utf-8') as f:
+        text = f.read()
+    assert len(PLANT_STARTED.findall(text)) == 1, text[-2000:]
 
 
 def test_sil_bag_holds_every_published_message(lockstep_run):

@@ -30,7 +30,7 @@ RECORDER_READY = 'recording'
 RUN_KEYS = ('cycles', 'real_time_factor', 'wall_time', 'timeouts', 'resends', 'missed_deadlines', 'clamped',
             'healthy', 'reasons')
 START_TIMEOUT = 60.0      # s for a node to come up, and for the plant to find its peers
-PLANT_STARTED = re.compile(r'\] run [0-9a-f]+ started')
+PLANT_STARTED = re.compile(r'\]: run [0-9a-f]+ started$', re.M)
 
 
 class SilError(Exception):
