@@ -15,7 +15,6 @@ The ``ros`` fixture (import it into a test module) gives a started client and cl
 """
 from __future__ import annotations
 
-import math
 import os
 import threading
 import time
@@ -392,9 +391,10 @@ def run_lockstep(procs, ros: RosClient, tmp_path, values: dict, ns: str | None =
 
 
 def compare_with_simulate(run: dict, values: dict, rel_tol: float = 1e-9, label: str = 'lockstep',
-                          faults_ok: bool = False) -> dict:
+                          faults_ok: bool = False, ours=None) -> dict:
     """Deviations of a run (from :meth:`Loop.fly`) from simulate(values), per series relative to the
-    series' largest value; asserts each is at most ``rel_tol``."""
+    series' largest value; asserts each is at most ``rel_tol``. ``ours(msg)``: a torque the test itself
+    published (a rogue's), not the controller's."""
     ref = simulate(values)
     K, N = run['K'], ref.num_modes
     T = round(1e9 / values['rate_hz'])
@@ -402,10 +402,8 @@ def compare_with_simulate(run: dict, values: dict, rel_tol: float = 1e-9, label:
     assert status['cycles'] == K and status['done'] is True, status
     assert status['timeouts'] == 0 and (faults_ok or not any(k.startswith('fault.') for k in status)), status
 
-    # A rogue's torque (tests/test_fault_injection.py) may reach us before the controller's: keep the
-    # well-formed ones, which are the controller's.
-    torques = run['torque'].by_stamp(
-        keep=lambda msg: math.isfinite(msg.wrench.torque.z) and msg.header.frame_id == m.BODY_FRAME)
+    # A rogue's torque (tests/test_fault_injection.py) may reach us before the controller's.
+    torques = run['torque'].by_stamp(keep=lambda msg: not (ours and ours(msg)))
     assert sorted(torques) == [k * T for k in range(K)], 'torque stamps are not t_0..t_(K-1)'
     u_ros = np.array([torques[k * T].wrench.torque.z for k in range(K)])
 

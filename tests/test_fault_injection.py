@@ -5,6 +5,7 @@ rejected by reason on /diagnostics, and the run must still equal simulate() wher
 change it.
 """
 import signal
+import struct
 
 import pytest
 from sensor_msgs.msg import JointState
@@ -12,7 +13,7 @@ from sensor_msgs.msg import JointState
 from flexsat_ros import interface as m
 from flexsat_ros import params
 from flexsat_ros.model.config import period_ns
-from flexsat_ros.tools.hostile import EXTREME_PARAMETERS, Attacker
+from flexsat_ros.tools.hostile import EXTREME_PARAMETERS, Attacker, malformed
 from nominal import num_samples
 from rosclient import (COLLECT_QOS, Loop, compare_with_simulate, node_status, ros, topic,  # noqa: F401
                        wait_exit, write_params)
@@ -28,13 +29,23 @@ class Rogue:
     def __init__(self, ros, ns: str, T: int, at: set):
         self.T, self.at, self.fired = T, at, set()
         self.attacker = Attacker(ros.node, ns)
+        self.torques: set = set()       # (stamp, frame, bytes of u) of every torque we sent
         ros.node.create_subscription(JointState, topic(m.MEASUREMENT.name, ns), self._on_meas, COLLECT_QOS)
 
     def _on_meas(self, msg):
         k = m.to_ns(msg.header.stamp) // self.T
         if k in self.at and k not in self.fired:    # our own variants and resends come back here too
             self.fired.add(k)
+            self.torques |= {self.key(msg) for topic, msg, _ in malformed(k * self.T, self.T) if topic is m.TORQUE}
             self.attacker.fire(k * self.T, self.T)
+
+    @staticmethod
+    def key(msg):
+        return m.to_ns(msg.header.stamp), msg.header.frame_id, struct.pack('<d', msg.wrench.torque.z)
+
+    def sent(self, msg) -> bool:
+        """A torque of ours (a NaN matches its own bytes)."""
+        return self.key(msg) in self.torques
 
 
 def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
@@ -46,7 +57,7 @@ def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
     rogue = Rogue(ros, ns, T, at={10, 40, 70})
     run = loop.fly(values)
-    dev = compare_with_simulate(run, values, label='under rogue messages', faults_ok=True)
+    dev = compare_with_simulate(run, values, label='under rogue messages', faults_ok=True, ours=rogue.sent)
     assert rogue.fired == {10, 40, 70}
     plant = run['status']
     assert plant['healthy'] is True and plant['timeouts'] == 0, plant
