@@ -100,8 +100,12 @@ def test_sil_ctrl_c_stops_every_process_and_keeps_the_bag(tmp_path):
     sil = ManagedProcess([*CLI, 'sil', '--params-file', 'config/A1.yaml', '--bag', bag_dir],
                          cwd=REPO, log=tmp_path / 'sil.log').start()
     try:
-        assert sil.wait_for_output('t =', timeout=60), sil.output()
-        time.sleep(1.0)
+        # Interrupted once the run is flying: the progress shows sim time past 0 (t = 0.00 is printed while
+        # the plant still waits for its peers).
+        deadline = time.monotonic() + 60
+        while not any(float(t) > 0 for t in re.findall(r't =\s+(\d+\.\d+) /', sil.output())):
+            assert time.monotonic() < deadline and sil.running, sil.output()
+            time.sleep(0.2)
         sil.send_signal(signal.SIGINT)
         assert sil.wait(timeout=30) == 130, sil.output()
     finally:
