@@ -285,13 +285,17 @@ class PlantNode(Node):
         for applied, text in apply_options(v['realtime_priority'], v['realtime_cpus'], v['realtime_freeze_gc']):
             (self.get_logger().info if applied else self.get_logger().error)(text)
             self.rt_options.append(text)
-        # Every sub-interval's integrator built now, not in a period; calibrated: a period with one arrival.
-        parts = [self.model.binned(r, HOLD_BINS) for r in range(1, HOLD_BINS + 1)]
-        head, tail, X = parts[HOLD_BINS // 2 - 1], parts[HOLD_BINS - HOLD_BINS // 2 - 1], self.model.X
-        cal = calibrate(lambda: tail.advance(head.advance(X, 0.0), 0.0), T)
-        (self.get_logger().warning if cal.too_slow else self.get_logger().info)(cal.text(v['rate_hz']))
+        # Every sub-interval's integrator built now, not in a period; calibrated: a period with one arrival
+        # halfway (two intervals).
+        for r in range(1, HOLD_BINS):
+            self.model.binned(r, HOLD_BINS)
+        half, X = self.model.binned(HOLD_BINS // 2, HOLD_BINS), self.model.X
+        rest = self.model.binned(HOLD_BINS - HOLD_BINS // 2, HOLD_BINS)
+        cal = calibrate(lambda: rest.advance(half.advance(X, 0.0), 0.0), T)
+        text = cal.text(v['rate_hz'])
+        (self.get_logger().warning if cal.too_slow else self.get_logger().info)(text)
         if cal.too_slow:
-            self.rate_warning = cal.text(v['rate_hz'])
+            self.rate_warning = text
         self._watch = DeadlineWatch(v['rate_hz'])
         self._arrivals: list[tuple[float, float]] = []   # (periods after t_k it acts, torque)
         self._answered = self._in_time = False
