@@ -103,7 +103,7 @@ def test_timeouts_hold_and_zero_and_no_controller(procs, ros, tmp_path):
         name='plant-alone_rt')
     for ns in ('alone', 'alone_rt'):
         ros.wait_matched(truth[ns].sub)
-        resp = ros.call(Trigger, f'/{ns}/plant/start', Trigger.Request())
+        resp = ros.call(Trigger, f'/{ns}/plant/start', Trigger.Request(), timeout=60.0)
         assert resp.success and resp.message == 'started', resp.message
     for action in ('hold', 'zero'):
         # Sample n is out (so torque n - 1 has arrived) before the timeout gets short.

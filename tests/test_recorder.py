@@ -364,6 +364,8 @@ msg = JointState(name=['a'] * 8, position=[0.1] * 8, velocity=[0.1] * 8, effort=
 for i in range(int(sys.argv[1])):
     msg.header.stamp.nanosec = i
     pub.publish(msg)
+    if i == 0:   # a stream's leading gap reads as sent before we subscribed: sample 1 must arrive
+        pub.wait_for_all_acked(Duration(seconds=10))
 pub.wait_for_all_acked(Duration(seconds=10))
 '''
 
