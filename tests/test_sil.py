@@ -12,7 +12,11 @@ import pytest
 from flexsat_ros import bag, params
 from nominal import num_samples
 from flexsat_ros.tools.processes import ManagedProcess
-from flexsat_ros.tools.sil import PLANT_STARTED
+from flexsat_ros import interface as m
+from flexsat_ros.nodes.qos import LATCHED_QOS
+from flexsat_ros.tools.sil import Progress
+from rosclient import ros  # noqa: F401  (fixture)
+from std_msgs.msg import Header
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLI = [sys.executable, '-m', 'flexsat_ros.tools.cli']
@@ -52,13 +56,30 @@ def test_sil_summary_equals_offline_sim(lockstep_run):
     assert sil['cycles'] == 300 and sil['timeouts'] == 0 and sil['real_time_factor'] > 0
 
 
-def test_sil_recognizes_the_plant_start_in_its_log(lockstep_run):
-    """run_sil's start deadline ends once this matches the plant's log: a run longer than the deadline
-    must not be stopped as "did not start"."""
-    sil, _ = lockstep_run
-    with open(os.path.join(sil['logs'], 'plant.log'), encoding='utf-8') as f:
-        text = f.read()
-    assert len(PLANT_STARTED.findall(text)) == 1, text[-2000:]
+def test_sil_sees_the_plant_start_on_the_run_topic(ros, ros_domain_id):
+    """run_sil's start deadline ends when the plant's run id arrives on interface.RUN (latched: one
+    published before the watcher subscribed counts too), so a run longer than the deadline is not
+    stopped as "did not start"."""
+    pub = ros.publisher(Header, m.RUN.name, LATCHED_QOS)
+    watch = Progress(ros_domain_id, None, 1.0)
+    try:
+        watch.poll()
+        assert watch.run_id == ''
+        pub.publish(Header(frame_id='5e1f'))
+        deadline = time.monotonic() + 20.0
+        while not watch.run_id and time.monotonic() < deadline:
+            watch.poll()
+        assert watch.run_id == '5e1f'
+    finally:
+        watch.close()
+    late = Progress(ros_domain_id, None, 1.0)   # subscribes after the publish
+    try:
+        deadline = time.monotonic() + 20.0
+        while not late.run_id and time.monotonic() < deadline:
+            late.poll()
+        assert late.run_id == '5e1f'
+    finally:
+        late.close()
 
 
 def test_sil_bag_holds_every_published_message(lockstep_run):

@@ -13,7 +13,6 @@ import contextlib
 import datetime
 import json
 import os
-import re
 import sys
 import tempfile
 import time
@@ -30,7 +29,6 @@ RECORDER_READY = 'recording'
 RUN_KEYS = ('cycles', 'real_time_factor', 'wall_time', 'timeouts', 'resends', 'missed_deadlines', 'clamped',
             'healthy', 'reasons')
 START_TIMEOUT = 60.0      # s for a node to come up, and for the plant to find its peers
-PLANT_STARTED = re.compile(r'\]: run [0-9a-f]+ started$', re.M)
 
 
 class SilError(Exception):
@@ -70,13 +68,17 @@ def default_bag_dir(case: str, root: str = 'bags') -> str:
 
 class Progress:
     """Watches /diagnostics in this process (its own rclpy context): keeps each node's last status
-    (interface.status_values) and prints one progress line from the plant's."""
+    (interface.status_values) and prints one progress line from the plant's; and the run id the plant
+    publishes when it starts (interface.RUN)."""
 
     def __init__(self, domain_id: int | None, stream, duration: float):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.context import Context
         from rclpy.signals import SignalHandlerOptions
+        from std_msgs.msg import Header
+
+        from ..nodes.qos import LATCHED_QOS
 
         self._rclpy = rclpy
         self.stream = stream
@@ -92,16 +94,21 @@ class Progress:
             self.node = rclpy.create_node('flexsat_sil', context=self.context,
                                           enable_rosout=False, start_parameter_services=False)
         self.last: dict = {}                   # the plant's last status
+        self.run_id = ''                       # '' until the plant has started a run
         self.nodes: dict[str, dict] = {}       # node -> its last status
         self._names = {interface.status_name(n): n for n in interface.LOOP_NODES}
         self.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS.name, self._on_diag,
                                       interface.DIAGNOSTICS_QOS_DEPTH)
+        self.node.create_subscription(Header, interface.RUN.name, self._on_run, LATCHED_QOS)
         # Counted among the plant's measurement subscribers, so the plant starts only once this node is
         # matched: its final status then reaches us however short the run.
         from sensor_msgs.msg import JointState
         self.node.create_subscription(JointState, interface.MEASUREMENT.name, lambda msg: None, 1, raw=True)
         self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
+
+    def _on_run(self, msg):
+        self.run_id = msg.frame_id
 
     def _on_diag(self, msg):
         for status in msg.status:
@@ -219,7 +226,7 @@ def _fly(procs: ProcessSet, plant, watch) -> dict:
     while plant.running:
         watch.poll() if isinstance(watch, Progress) else time.sleep(0.2)
         if not started:
-            started = PLANT_STARTED.search(plant.output()) is not None
+            started = bool(watch.run_id) if isinstance(watch, Progress) else RUN_STARTED in watch.output()
             if not started and time.monotonic() > start_by:
                 raise SilError(f'the plant did not start within {START_TIMEOUT:g} s: {_tail(plant.output(), 2)}')
         for proc in procs.exited():
@@ -321,11 +328,19 @@ def run(a) -> int:
     return 0
 
 
+RUN_STARTED = 'run started:'
+
+
 def watch_main(duration: float) -> int:
-    """A run's status watcher as a process of its own (in a namespace of the run's): prints the plant's
-    final status and every node's reasons as one JSON line once the plant is done."""
+    """A run's status watcher as a process of its own (in a namespace of the run's): prints
+    'run started: <run id>' when the plant starts, then the plant's final status and every node's reasons
+    as one JSON line once the plant is done."""
     watch = Progress(None, None, duration)
     try:
+        while not (watch.run_id or watch.last.get('reasons')):
+            watch.poll()
+        if watch.run_id:
+            print(RUN_STARTED, watch.run_id, flush=True)
         while not (watch.last.get('done') or watch.last.get('reasons')):
             watch.poll()
         print(json.dumps({**watch.final(), 'reasons': watch.reasons()}), flush=True)
