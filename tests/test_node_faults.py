@@ -20,8 +20,8 @@ from flexsat_ros import params
 from flexsat_ros.model.config import period_ns, plant_config
 from flexsat_ros.model.loop import PlantModel, simulate
 from nominal import num_samples
-from rosclient import (Loop, Responder, compare_with_simulate, diagnostics_inbox, node_args, node_status,
-                       rel_dev, ros, topic, truth_arrays, wait_exit, write_params)  # noqa: F401 (ros: fixture)
+from rosclient import (RESTART_TRANSPORT, Loop, Responder, compare_with_simulate, diagnostics_inbox,  # noqa: F401
+                       node_args, node_status, rel_dev, ros, topic, truth_arrays, wait_exit, write_params)
 
 # A plant driven by the test (Responder) waits for no named controller or reference node.
 NO_PEERS = ("controller_node:=''", "reference_node:=''")
@@ -204,6 +204,11 @@ def test_torque_above_actuator_limit_is_clamped_and_counted(procs, ros, tmp_path
 
 # --- (d) a controller killed and restarted ------------------------------------------------------------
 def test_controller_sigkill_and_restart(procs, ros, tmp_path):
+    """The controller is SIGKILLed mid-run: the plant holds the torque, declares the controller lost, and
+    a new controller process picks the loop up to the last sample; the run completes, unhealthy.
+    Judged from the plant (its truth and status): our own subscription may match the new controller's
+    publisher late (discovery), and then never sees its first torques (volatile)."""
+    procs.env.update(RESTART_TRANSPORT)
     values = dict(A1, duration=6.0, torque_timeout=0.2)
     K, T, ns = num_samples(values), period_ns(values['rate_hz']), '/kill'
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
@@ -213,30 +218,31 @@ def test_controller_sigkill_and_restart(procs, ros, tmp_path):
                  f'torque {kill_at}')
     loop.controller.kill()
     assert loop.controller.returncode == -9
-    last_before = max(loop.torque.by_stamp())
     assert plant.running, 'the run ended before the controller was killed'
     t_kill = time.monotonic()
+    # The plant declares the controller lost (CONTROLLER_LOST timeouts in a row) before the new one
+    # starts, so the outage is that long however fast the restart.
+    lost = node_status(ros, loop.diag, 'plant', ns, timeout=30.0,
+                       until=lambda st: 'controller stopped answering' in str(st.get('reasons', '')))
     controller2 = procs.start_node('controller', node_args(loop.params_file, ns=ns), name='controller-2')
-    # It answers again: a torque for a later sample than any before the kill.
     # (60 s: a new participant after a SIGKILLed one is sometimes matched late on a loaded machine)
-    ros.wait_for(lambda: max(loop.torque.by_stamp()) > last_before + 5 * T, 60.0, 'torques after restart')
-    gap = time.monotonic() - t_kill
-    # The outage is longer than CONTROLLER_LOST timeouts: the run completes but is marked unhealthy.
     assert wait_exit(plant, 60.0) == 1, plant.output()[-3000:]
+    gap = time.monotonic() - t_kill
     status = node_status(ros, loop.diag, 'plant', ns)
     assert status['cycles'] == K and status['done'] is True, status
     assert status['timeouts'] >= 5 and 'controller stopped answering' in status['reasons'], status
-    torques = loop.torque.by_stamp()
-    after = [t for t in torques if t > last_before]
-    # The new controller answered up to the last sample, and the loop resumed after the gap. (Counting
-    # our inbox's torques is no measure: it may miss the new publisher's first ones before it matched.)
-    assert max(torques) == (K - 1) * T
-    assert status['timeouts'] < K - kill_at, 'the loop never resumed'
+    ros.wait_for(lambda: len(loop.truth.by_stamp()) == K + 1, 30.0, 'the whole truth stream')
     X, u = truth_of(loop.truth, values)
     assert np.all(np.isfinite(X))
+    # One burst of held samples (each repeats the torque before it), exactly the timeouts counted, then
+    # a new torque at every sample to the last: the new controller flew the rest of the run.
+    held = [k for k in range(kill_at, K) if u[k] == u[k - 1]]
+    first = held[0] if held else None
+    assert held == list(range(first, first + status['timeouts'])), (held, status['timeouts'])
+    assert first <= round(lost['sim_time'] * 1e9) // T and held[-1] < K - 1, 'the loop never resumed'
     assert controller2.running and 'adaptive law ready' in controller2.output()
-    print(f'\ncontroller SIGKILLed after sample {last_before // T}, answering again after {gap:.2f} s: '
-          f'{status["timeouts"]} timeouts, {len(after)} torques from the new controller, all {K} cycles')
+    print(f'\ncontroller SIGKILLed, torque held from sample {first} for {len(held)} samples, plant done '
+          f'{gap:.2f} s after the kill, all {K} cycles')
 
 
 # --- (e) a plant restarted ----------------------------------------------------------------------------

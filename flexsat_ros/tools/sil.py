@@ -228,7 +228,8 @@ def _fly(procs: ProcessSet, plant, watch) -> dict:
         if not started:
             started = bool(watch.run_id) if isinstance(watch, Progress) else RUN_STARTED in watch.output()
             if not started and time.monotonic() > start_by:
-                raise SilError(f'the plant did not start within {START_TIMEOUT:g} s: {_tail(plant.output(), 2)}')
+                raise SilError(f'the plant did not start within {START_TIMEOUT:g} s: '
+                               f'{_tail(plant.output(), 2)}')
         for proc in procs.exited():
             if proc is not plant and proc is not watch:
                 raise SilError(f'{proc.name} exited with status {proc.returncode}: {_tail(proc.output())}')
