@@ -77,8 +77,11 @@ def fly(values: dict, *, record: bool, env: dict, repo: Path, work: Path, timeou
         peers = [f'{n}_node:=' + ("''" if n in skip_nodes else n) for n in ('controller', 'reference')]
         plant = nodes['plant'] = start('plant', [*node_args, '-p', f'min_subscribers:={3 if record else 2}',
                                                  *(x for p in peers for x in ('-p', p))])
-        if not plant.wait_for_output(' started', 60):
-            raise RuntimeError(f'plant did not start:\n{plant.output()[-2000:]}')
+        start_by = time.monotonic() + 60
+        while not watch.run_id:         # the plant's run id on interface.RUN: the run has started
+            if not plant.running or time.monotonic() > start_by:
+                raise RuntimeError(f'plant did not start:\n{plant.output()[-2000:]}')
+            watch.poll()
         meter = c.CpuMeter({n: p.pid for n, p in nodes.items()})
         spy_exe = shutil.which('py-spy') or str(Path(sys.executable).parent / 'py-spy')
         if profile and not os.path.exists(spy_exe):

@@ -314,8 +314,14 @@ time.sleep(60)           # wait for a signal
 ])
 def test_children_die_with_parent(mode, sig, expected):
     root = str(processes.__file__).rsplit('/flexsat_ros/', 1)[0]
+    # Default dispositions, as a terminal starts it: under nohup SIGHUP would arrive ignored, and an
+    # ignored signal stays ignored (by design).
+    def default_dispositions():
+        for s in (signal.SIGTERM, signal.SIGHUP):
+            signal.signal(s, signal.SIG_DFL)
     parent = subprocess.Popen([PY, '-c', PARENT, mode], stdout=subprocess.PIPE, text=True,
-                              env={**os.environ, 'PYTHONPATH': root}, start_new_session=True)
+                              env={**os.environ, 'PYTHONPATH': root}, start_new_session=True,
+                              preexec_fn=default_dispositions)
     try:
         child = int(parent.stdout.readline())
         assert mode == 'atexit' or pid_alive(child)
