@@ -176,9 +176,14 @@ def run_cli(args, procs, name):
                        name=name, cwd=str(REPO))
 
 
+def finished_rows(out: Path) -> int:
+    """Rows written (a row being written is a hidden .tmp- file until it is complete)."""
+    return len(list((out / 'rows').glob('[0-9]*.json')))
+
+
 def wait_rows(out: Path, n: int, proc, timeout=120.0) -> None:
     t0 = time.monotonic()
-    while not ((out / 'rows').is_dir() and len(os.listdir(out / 'rows')) >= n):
+    while not ((out / 'rows').is_dir() and finished_rows(out) >= n):
         assert proc.running, proc.output()
         assert time.monotonic() - t0 < timeout, 'campaign made no progress'
         time.sleep(0.1)
@@ -195,7 +200,7 @@ def test_ctrl_c_keeps_finished_runs_and_the_same_command_resumes(flown, tmp_path
         proc.send_signal(signal.SIGINT)
         assert proc.wait(60) == 130
         assert 'run the same command to resume' in proc.output()
-    kept = len(os.listdir(out / 'rows'))
+    kept = finished_rows(out)
     assert 2 <= kept < 8
     assert cli.main(['campaign', *map(str, args)]) == 0
     assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)      # as if never stopped
