@@ -78,10 +78,9 @@ def fly(values: dict, *, record: bool, env: dict, repo: Path, work: Path, timeou
         plant = nodes['plant'] = start('plant', [*node_args, '-p', f'min_subscribers:={3 if record else 2}',
                                                  *(x for p in peers for x in ('-p', p))])
         start_by = time.monotonic() + 60
-        while not watch.run_id:         # the plant's run id on interface.RUN: the run has started
+        while not watch.started(1.0):
             if not plant.running or time.monotonic() > start_by:
                 raise RuntimeError(f'plant did not start:\n{plant.output()[-2000:]}')
-            watch.poll()
         meter = c.CpuMeter({n: p.pid for n, p in nodes.items()})
         spy_exe = shutil.which('py-spy') or str(Path(sys.executable).parent / 'py-spy')
         if profile and not os.path.exists(spy_exe):

@@ -66,18 +66,12 @@ def test_sil_sees_the_plant_start_on_the_run_topic(ros, ros_domain_id):
         watch.poll()
         assert watch.run_id == ''
         pub.publish(Header(frame_id='5e1f'))
-        deadline = time.monotonic() + 20.0
-        while not watch.run_id and time.monotonic() < deadline:
-            watch.poll()
-        assert watch.run_id == '5e1f'
+        assert watch.started(20.0) and watch.run_id == '5e1f'
     finally:
         watch.close()
     late = Progress(ros_domain_id, None, 1.0)   # subscribes after the publish
     try:
-        deadline = time.monotonic() + 20.0
-        while not late.run_id and time.monotonic() < deadline:
-            late.poll()
-        assert late.run_id == '5e1f'
+        assert late.started(20.0) and late.run_id == '5e1f'
     finally:
         late.close()
 

@@ -119,6 +119,13 @@ class Progress:
                 self.last = self.nodes[node]
                 self._show()
 
+    def started(self, timeout: float) -> bool:
+        """Whether the plant has started a run (its id arrived), waiting for that at most ``timeout``."""
+        deadline = time.monotonic() + timeout
+        while not self.run_id and time.monotonic() < deadline:
+            self.poll()
+        return bool(self.run_id)
+
     def final(self, timeout: float = 5.0) -> dict:
         """The plant's final status (done, or failed with reasons): waits for it at most ``timeout``."""
         deadline = time.monotonic() + timeout
