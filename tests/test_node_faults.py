@@ -237,7 +237,8 @@ def test_controller_sigkill_and_restart(procs, ros, tmp_path):
     # One burst of held samples (each repeats the torque before it), exactly the timeouts counted, then
     # a new torque at every sample to the last: the new controller flew the rest of the run.
     held = [k for k in range(kill_at, K) if u[k] == u[k - 1]]
-    first = held[0] if held else None
+    assert held, 'no sample held the torque'
+    first = held[0]
     assert held == list(range(first, first + status['timeouts'])), (held, status['timeouts'])
     assert first <= round(lost['sim_time'] * 1e9) // T and held[-1] < K - 1, 'the loop never resumed'
     assert controller2.running and 'adaptive law ready' in controller2.output()

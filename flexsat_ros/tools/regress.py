@@ -245,8 +245,7 @@ class _Driver:
             if time.monotonic() > deadline:
                 raise RegressError(f'controller did not come up within {START_TIMEOUT:g} s: '
                                    f'{_tail(self.ctl.output())}')
-            with signals_deferred():
-                self.executor.spin_once(timeout_sec=0.05)
+            _spin_once(self.executor)
 
     def send(self, t: int) -> None:
         self.pub_ref.publish(self.ref[t])
@@ -259,8 +258,7 @@ class _Driver:
         self.send(t)
         first = last = time.monotonic()
         while t not in self.answers:
-            with signals_deferred():
-                self.executor.spin_once(timeout_sec=0.05)
+            _spin_once(self.executor)
             now = time.monotonic()
             if t in self.answers:
                 break
@@ -308,6 +306,11 @@ def _drive(domain_id: int, ctl, stamps, meas, ref, answer_timeout: float, change
             rclpy.try_shutdown(context=ctx)
 
 
+def _spin_once(executor) -> None:
+    with signals_deferred():    # a Ctrl-C comes after the spin, as KeyboardInterrupt, not from rclpy
+        executor.spin_once(timeout_sec=0.05)
+
+
 def _set(executor, client, parameters: list, t: int, timeout: float) -> None:
     """Set recorded parameter changes on the controller; RegressError unless every one is taken."""
     from rcl_interfaces.srv import SetParameters
@@ -316,8 +319,7 @@ def _set(executor, client, parameters: list, t: int, timeout: float) -> None:
     while not future.done():
         if time.monotonic() > deadline:
             raise RegressError(f'controller did not answer set_parameters before t = {t * 1e-9:.6f} s')
-        with signals_deferred():
-            executor.spin_once(timeout_sec=0.05)
+        _spin_once(executor)
     refused = [f'{p.name}: {r.reason}' for p, r in zip(parameters, future.result().results)
                if not r.successful]
     if refused:
