@@ -8,15 +8,18 @@ import sys
 import time
 
 import pytest
+from geometry_msgs.msg import WrenchStamped
+from rclpy.serialization import deserialize_message
+from std_msgs.msg import Header
 
 from flexsat_ros import bag, params
-from nominal import num_samples
-from flexsat_ros.tools.processes import ManagedProcess
 from flexsat_ros import interface as m
+from flexsat_ros.model.config import period_ns
 from flexsat_ros.nodes.qos import LATCHED_QOS
+from flexsat_ros.tools.processes import ManagedProcess
 from flexsat_ros.tools.sil import Progress
+from nominal import num_samples
 from rosclient import ros  # noqa: F401  (fixture)
-from std_msgs.msg import Header
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLI = [sys.executable, '-m', 'flexsat_ros.tools.cli']
@@ -80,12 +83,17 @@ def test_sil_bag_holds_every_published_message(lockstep_run):
     sil, bag_dir = lockstep_run
     assert sil['bag'] == bag_dir
     values = params.resolve('config/A1.yaml', ['duration:=3.0'])
-    K = num_samples(values)
+    K, T = num_samples(values), period_ns(values['rate_hz'])
     info = bag.bag_info(bag_dir)
     counts = {name: t.message_count for name, t in info.topics.items()}
     resends = sil['resends']
     assert counts['/flexsat/measurement'] == K + resends
-    assert counts['/flexsat/torque'] == K
+    # One torque per sample, and the same torque again for each resent sample the controller had
+    # already answered (its answer was still on the way): byte-identical repeats.
+    torques = [msg.data for msg in bag.read_bag(bag_dir, topics=['/flexsat/torque'])]
+    stamps = sorted({m.to_ns(deserialize_message(d, WrenchStamped).header.stamp) for d in torques})
+    assert stamps == [k * T for k in range(K)] and len(set(torques)) == K
+    assert K <= counts['/flexsat/torque'] == len(torques) <= K + resends
     assert counts['/flexsat/controller_state'] == K
     assert counts['/flexsat/truth'] == K + 1
     assert counts['/clock'] == K + 1 + resends
