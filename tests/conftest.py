@@ -2,8 +2,9 @@
 
 At configure time (before any test module is imported, so module-level ``rclpy.init()`` is
 covered too) this claims a ROS domain id unique on this machine and puts it, with
-localhost-only discovery, into ``os.environ`` for the whole run.  Every pytest process
-(including each xdist worker) holds its own lease until it exits.
+localhost-only discovery and the flexsat Fast DDS profile (nodes/fastdds.py, what every flexsat
+participant takes), into ``os.environ`` for the whole run.  Every pytest process (including each
+xdist worker) holds its own lease until it exits.
 
 Fixtures
     ``ros_domain_id``  (session) the claimed domain id.
@@ -25,6 +26,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:  # plain `pytest` without an install still finds the package
     sys.path.insert(0, str(REPO_ROOT))
 
+from flexsat_ros.nodes.fastdds import PROFILE_VARS, use_fastdds_profile  # noqa: E402
 from flexsat_ros.tools.processes import ProcessSet, claim_domain_id, ros_env  # noqa: E402
 
 _LEASE = pytest.StashKey()
@@ -38,13 +40,14 @@ def pytest_configure(config):
     config.addinivalue_line('markers', 'slow: takes more than a few seconds')
     lease = claim_domain_id()
     config.stash[_LEASE] = lease
-    config.stash[_SAVED_ENV] = {k: os.environ.get(k) for k in _ISOLATION_VARS}
+    config.stash[_SAVED_ENV] = {k: os.environ.get(k) for k in (*_ISOLATION_VARS, *PROFILE_VARS)}
     isolated = ros_env(lease.domain_id)
     for key in _ISOLATION_VARS:
         if key in isolated:
             os.environ[key] = isolated[key]
         else:
             os.environ.pop(key, None)
+    use_fastdds_profile()
 
 
 def pytest_unconfigure(config):

@@ -50,7 +50,6 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from .. import bag as bagmod
 from .. import interface as m
 from . import parameters
-from .fastdds import use_fastdds_profile
 from .loss import Loss
 from .raw import StartupError, message_class, type_name_of
 from .realtime import set_niceness
@@ -396,7 +395,6 @@ def _overrides(opts) -> list[Parameter]:
 
 def main(args=None):
     args, prog, opts = command_line(args, 'recorder', build_parser)
-    use_fastdds_profile()
     factory = functools.partial(RecorderNode, parameter_overrides=_overrides(opts))
     return run_node(prog, factory, args, until=lambda node: node.failed, executor='single')
 

@@ -45,7 +45,6 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProf
 from .. import bag as bagmod
 from .. import interface as m
 from . import parameters
-from .fastdds import use_fastdds_profile
 from .raw import StartupError, leading_stamp_ns, message_class
 from .spin import command_line, run_node
 
@@ -345,9 +344,9 @@ def _overrides(opts) -> list[Parameter]:
 
 def main(args=None):
     args, prog, opts = command_line(args, 'replay', build_parser)
-    use_fastdds_profile(heartbeat_period=HEARTBEAT_PERIOD)
     factory = functools.partial(ReplayNode, parameter_overrides=_overrides(opts))
-    return run_node(prog, factory, args, until=lambda node: node.finished)
+    return run_node(prog, factory, args, until=lambda node: node.finished,
+                    heartbeat_period=HEARTBEAT_PERIOD)
 
 
 if __name__ == '__main__':

@@ -21,6 +21,7 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
+from .fastdds import HEARTBEAT_PERIOD, use_fastdds_profile
 from .parameters import StartupParameterError, usage, wants_help
 
 SPIN_TIMEOUT = 0.1   # s: how often a spinning node looks at its stop condition
@@ -46,14 +47,17 @@ class _StopFlag:
             signal.signal(s, handler)
 
 
-def run_node(name: str, factory, args=None, *, until=None, executor: str = 'events') -> int:
+def run_node(name: str, factory, args=None, *, until=None, executor: str = 'events',
+             heartbeat_period: float = HEARTBEAT_PERIOD) -> int:
     """Create the node with ``factory()``, spin it until ``until(node)``, a signal or shutdown; clean up.
 
+    The process's participant takes the flexsat Fast DDS profile (fastdds.py) with ``heartbeat_period``.
     Returns the exit status: 0, 2 for a bad startup parameter, or what ``node.exit_status`` holds.
     """
     if wants_help(args):
         print(usage(name))
         return 0
+    use_fastdds_profile(heartbeat_period=heartbeat_period)
     stop = _StopFlag()
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)

@@ -197,9 +197,9 @@ def regress(bag_dir, params_file: str | None = None, assignments=(), *,
 @contextmanager
 def _ros_environment(domain_id: int):
     """This process's environment set to the regress domain (localhost discovery), restored after."""
-    from ..nodes.fastdds import use_fastdds_profile
+    from ..nodes.fastdds import PROFILE_VARS, use_fastdds_profile
     with environ(ros_env(domain_id, base={}), remove=('ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS'),
-                 restore=('FASTRTPS_DEFAULT_PROFILES_FILE',)):
+                 restore=PROFILE_VARS):
         use_fastdds_profile()   # announce every 0.2 s: the controller hears us at once
         yield
 

@@ -78,6 +78,7 @@ class Progress:
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Header
 
+        from ..nodes.fastdds import PROFILE_VARS, use_fastdds_profile
         from ..nodes.qos import LATCHED_QOS
 
         self._rclpy = rclpy
@@ -89,7 +90,8 @@ class Progress:
         # The run's isolation (domain None: this process's environment is the run's) holds while the
         # participant is made; os.environ is then as it was, so a caller flying several runs in one
         # process (tests, campaigns) keeps its own domain.
-        with environ({} if domain_id is None else ros_env(domain_id, base={})):
+        with environ({} if domain_id is None else ros_env(domain_id, base={}), restore=PROFILE_VARS):
+            use_fastdds_profile()
             rclpy.init(context=self.context, args=[], signal_handler_options=SignalHandlerOptions.NO)
             self.node = rclpy.create_node('flexsat_sil', context=self.context,
                                           enable_rosout=False, start_parameter_services=False)
