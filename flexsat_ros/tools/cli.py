@@ -83,7 +83,9 @@ def _cmd_params(a) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``flexsat`` parser; of the EXTRA_COMMANDS only ``command``'s module is imported for its
+    options (None: every one), so a command starts without loading what the others need."""
     ap = argparse.ArgumentParser(prog='flexsat', description=__doc__.split('\n')[0])
     sub = ap.add_subparsers(dest='command', required=True, metavar='COMMAND')
 
@@ -101,8 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_parser(name, help=f'run the {name} node (arguments go to the node: --ros-args ...)')
     for name, module, help_text in EXTRA_COMMANDS:
         p = sub.add_parser(name, help=help_text)
-        importlib.import_module(module).add_arguments(p)
-        p.set_defaults(func=importlib.import_module(module).run)
+        if command in (None, name):
+            module = importlib.import_module(module)
+            module.add_arguments(p)
+            p.set_defaults(func=module.run)
     return ap
 
 
@@ -122,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in NODE_COMMANDS:
         module = importlib.import_module(NODE_COMMANDS[argv[0]])
         return module.main(args=[f'flexsat {argv[0]}', *argv[1:]]) or 0
-    ap = build_parser()
+    ap = build_parser(argv[0] if argv else None)
     a = ap.parse_args(argv)
     try:
         return a.func(a)
