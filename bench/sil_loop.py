@@ -203,13 +203,13 @@ def main(argv=None) -> int:
     ap.add_argument('--env', action='append', default=[], metavar='K=V', help='extra environment for nodes')
     ap.add_argument('--node-args', action='append', default=[], metavar='NODE=ARGS',
                     help="extra ROS args for one node, e.g. 'controller=-p use_sim_time:=false'")
-    ap.add_argument('--quick', action='store_true', help='tiny case: 2 s, 1 repeat, short ping-pong')
+    ap.add_argument('--quick', action='store_true', help='tiny case: 1 s, 1 repeat, short ping-pong')
     ap.add_argument('--no-write', action='store_true', help='do not update bench/results.md')
     ap.add_argument('--label', help='results.md section of its own for this variant (default: the main one)')
     ap.add_argument('--note', default='', help='a sentence for results.md saying what the variant is')
     a = ap.parse_args(argv)
     if a.quick:
-        a.duration, a.repeat, a.pingpong_n = 2.0, 1, 200
+        a.duration, a.repeat, a.pingpong_n = 1.0, 1, 50
     m = c.machine()
     print(f'machine: {c.machine_line(m)}', flush=True)
     repo = Path(a.repo).resolve()
@@ -222,7 +222,7 @@ def main(argv=None) -> int:
     variants = {'with': [True], 'without': [False], 'both': [False, True]}[a.recorder]
     runs = {v: [] for v in variants}
     work_root = Path(tempfile.mkdtemp(prefix='flexsat_bench_sil_'))
-    warm = 50 if a.quick else 200
+    warm = 10 if a.quick else 200
     try:
         with claim_domain_id() as lease:
             env = ros_env(lease.domain_id, log_dir=str(work_root / 'ros_log'))

@@ -399,7 +399,11 @@ def compare_with_simulate(run: dict, values: dict, rel_tol: float = 1e-9, label:
                           faults_ok: bool = False, ours=None) -> dict:
     """Deviations of a run (from :meth:`Loop.fly`) from simulate(values), per series relative to the
     series' largest value; asserts each is at most ``rel_tol``. ``ours(msg)``: a torque the test itself
-    published (a rogue's), not the controller's."""
+    published (a rogue's), not the controller's.
+
+    A plain lockstep run repeats simulate()'s arithmetic (only the tip is summed in another order), so it
+    is within a few ulps; the default 1e-9 also holds runs that do not repeat it step for step (a restarted
+    reference recomputes v), whose round-off the loop amplifies ~2e4-fold (tolerance.loop_cond)."""
     ref = simulate(values)
     K, N = run['K'], ref.num_modes
     T = round(1e9 / values['rate_hz'])

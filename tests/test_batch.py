@@ -1,5 +1,6 @@
 """model/batch.py against the single-run loop (loop.simulate, what `flexsat sim` runs): each run of a batch
-equals its single run to 1e-9 relative, whatever else is in the batch (bit for bit), divergence is a
+equals its single run to round-off as the loop amplifies it (~1e-9 relative), whatever else is in the batch
+(bit for bit), divergence is a
 per-run outcome with the single run's reason, and every parameter the loop uses is read back from the
 built model (and every other one provably does not reach the loop)."""
 import math
@@ -12,6 +13,7 @@ from flexsat_ros.model.batch import APPLIED, Batch, Diverged, RunProduct, simula
 from flexsat_ros.model import NonFiniteError, ValidityError
 from flexsat_ros.model.loop import simulate
 from flexsat_ros.tools import report
+from tolerance import EPS, assert_close, loop_cond, metric_scale
 
 FIELDS = ('X', 'v', 'u', 'e', 'ky_hat', 'U_hat', 'tip')
 
@@ -49,13 +51,17 @@ def test_each_run_equals_its_single_run():
     results = simulate_many(RUNS)
     for values, r in zip(RUNS, results):
         s = simulate(values)
-        for f in FIELDS:
-            assert rel_err(getattr(r, f), getattr(s, f)) <= 1e-9, f
-        assert np.array_equal(r.saturated, s.saturated)
         m_b, m_s = report.metrics(report.from_loop(r)), report.metrics(report.from_loop(s))
+        # The two sum in different orders: round-off, amplified by the loop (loop_cond, up to 2.4e4 here),
+        # a couple of ulps per sample over K samples, at each series' scale.
+        K, cond = len(s.u), loop_cond(m_s, values['lam'])
+        for f in FIELDS:
+            assert rel_err(getattr(r, f), getattr(s, f)) <= 2 * K * cond * EPS, f
+        assert np.array_equal(r.saturated, s.saturated)
         assert m_b.keys() == m_s.keys()
         for k in m_s:
-            np.testing.assert_allclose(m_b[k], m_s[k], rtol=1e-9, atol=0, err_msg=k)
+            scale = np.abs(s.U_hat).max(axis=0) if k == 'U_hat_final' else metric_scale(m_s, k)
+            assert_close(m_b[k], m_s[k], ulps=2 * K, cond=cond, scale=scale, err_msg=k)
     assert results[3].saturated.any()           # the limit was really reached
 
 
@@ -100,7 +106,10 @@ def test_applied_values_are_read_back_from_the_built_model():
         if isinstance(want, (bool, str)):
             assert got == want, name
         else:
-            np.testing.assert_allclose(got, want, rtol=1e-12, err_msg=name)
+            # read back through a cube root (orbit altitude, cond (R + h) / h ~ 10), log of exp(-h / tau)
+            # (cond tau / h, 100 here) and 1 - exp(-T / tau): a few ulps times the largest of those
+            cond = values['disturbance_time_constant'] * values['rate_hz'] * max(Batch([values]).substeps)
+            assert_close(got, want, ulps=16, cond=cond, scale='each', err_msg=name)
 
 
 @pytest.mark.parametrize('name', [p.name for p in params.TABLE if p.name not in APPLIED

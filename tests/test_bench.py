@@ -26,9 +26,11 @@ def test_pingpong():
 
 
 def test_sil_loop():
-    fig = run_bench('sil_loop.py', '--quick', '--no-write')
-    assert fig['without_recorder']['ratio_cycle_to_round_trip'] > 0
-    assert fig['with_recorder']['real_time_factor'] > 0
+    """With the recorder: the variant that runs every part of the script (the other only leaves it out)."""
+    fig = run_bench('sil_loop.py', '--quick', '--recorder', 'with', '--no-write')
+    run = fig['with_recorder']
+    assert run['ratio_cycle_to_round_trip'] > 0 and run['real_time_factor'] > 0
+    assert run['bag_missing_runs'] == [0] and 'recorder' in run['cpu_us_per_cycle']
     assert {'ratio_cycle_to_round_trip', 'real_time_factor', 'target_ratio', 'target_rtf', 'met'} <= fig.keys()
 
 
@@ -55,3 +57,18 @@ def test_chaos():
     fig = run_bench('chaos.py', '--quick', '--seed', '9', '--no-write')     # extreme, kill_controller, attack
     assert fig['faults_injected'] == len(fig['events']) > 0
     assert fig['faults_survived'] == fig['faults_injected'] and fig['runs_mislabelled'] == 0
+
+
+def test_bag_write():
+    fig = run_bench('bag_write.py', '--quick')
+    assert fig['messages'] == 5000 and fig['flexsat_msgs_per_s'] > 0 and fig['mcap_writer_msgs_per_s'] > 0
+    kill = fig['sigkill']
+    assert 0 < kill['flexsat'] == kill['recovered_flexsat'] == kill['recovered_rosbags']
+
+
+def test_replay():
+    """Timed replay of the committed sample bag: every message back, byte for byte (the script exits
+    otherwise), and its timing error figures against their targets."""
+    fig = run_bench('replay.py', '--quick', '--no-write')
+    assert fig['attempts'] == 1 and len(fig['p99_ms_runs']) == 1
+    assert 0 <= fig['p99_ms'] <= fig['max_ms'] and 'met' in fig

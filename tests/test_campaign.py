@@ -19,6 +19,7 @@ from flexsat_ros.tools import cli
 from flexsat_ros.tools.campaign import engine, store, summary
 from flexsat_ros.tools.campaign import spec as specmod
 from flexsat_ros.tools.processes import ProcessSet
+from tolerance import assert_close, loop_cond, metric_scale
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -82,10 +83,14 @@ def test_table_holds_what_each_run_used_and_measured(flown):
         seed, values = spec.run_values(r['index'])
         assert r['seed'] == seed
         for name in spec.dispersions:
-            assert r[name.name] == pytest.approx(values[name.name], rel=1e-12, abs=0), name.name
+            assert r[name.name] == values[name.name], name.name       # copied into the model and read back
         m = engine.run_metrics(simulate(values), spec.settling_band)     # what `flexsat sim --json` prints
         for k, v in m.items():
-            assert r[k] == pytest.approx(v, rel=1e-9, abs=0) if math.isfinite(v) else r[k] == v, k
+            if math.isfinite(v):     # the batch against the one-run loop, as tests/test_batch.py bounds it
+                assert_close(r[k], v, ulps=2 * m['samples'], cond=loop_cond(m, values['lam']),
+                             scale=metric_scale(m, k), err_msg=k)
+            else:
+                assert r[k] == v, k
         assert r['pass: max_abs_torque <= 9.5'] == (r['max_abs_torque'] <= 9.5)
         assert r['status'] == ('ok' if r['max_abs_torque'] <= 9.5 else 'failed requirement')
     assert len({r['hub_inertia'] for r in rows}) == 8 and len({r['disturbance_seed'] for r in rows}) == 8
@@ -112,20 +117,6 @@ def test_rerun_and_report_from_dir_alone(flown, capsys):
         assert (out / 'figures' / f'{name}.png').stat().st_size > 5000
     rc, _, err = campaign('rerun', out, 99, capsys=capsys)
     assert rc == 2 and 'run 99' in err
-
-
-def test_resume_flies_only_what_is_missing(flown, capsys):
-    spec, out, rows = flown
-    kept = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in (out / 'rows').iterdir()}
-    for i in (2, 6):
-        (out / 'rows' / f'{i:06d}.json').unlink()
-    rc, text, _ = campaign('run', spec, '--out', out, '--workers', '1', '--json', '--no-figures',
-                           capsys=capsys)
-    assert rc == 0 and json.loads(text)['runs_flown_now'] == 2
-    for p in (out / 'rows').iterdir():
-        if p.name not in ('000002.json', '000006.json'):
-            assert (p.read_bytes(), p.stat().st_mtime_ns) == kept[p.name]
-    assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)
 
 
 @pytest.mark.parametrize('change, words', [
@@ -189,49 +180,10 @@ def wait_rows(out: Path, n: int, proc, timeout=120.0) -> None:
         time.sleep(0.1)
 
 
-@pytest.mark.slow
-def test_ctrl_c_keeps_finished_runs_and_the_same_command_resumes(flown, tmp_path):
-    spec, _, rows = flown
-    out = tmp_path / 'dir'
-    args = ['run', spec, '--out', out, '--workers', '1', '--batch', '1', '--json', '--no-figures']
-    with ProcessSet() as procs:
-        proc = run_cli(args, procs, 'campaign')
-        wait_rows(out, 2, proc)
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(60) == 130
-        assert 'run the same command to resume' in proc.output()
-    kept = finished_rows(out)
-    assert 2 <= kept < 8
-    assert cli.main(['campaign', *map(str, args)]) == 0
-    assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)      # as if never stopped
-
-
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(('127.0.0.1', 0))
         return s.getsockname()[1]
-
-
-@pytest.mark.slow
-def test_dask_cluster_losing_a_worker_gives_the_local_table(flown, tmp_path):
-    spec, _, rows = flown
-    port = free_port()
-    address = f'tcp://127.0.0.1:{port}'
-    out = tmp_path / 'dask'
-    with ProcessSet(log_dir=tmp_path / 'logs') as procs:
-        procs.start([BIN / 'dask', 'scheduler', '--host', '127.0.0.1', '--port', port, '--no-dashboard'],
-                    name='scheduler')
-        workers = [procs.start([BIN / 'dask', 'worker', address, '--nthreads', '1', '--no-nanny',
-                                '--no-dashboard', '--name', f'w{k}'], name=f'worker{k}') for k in range(2)]
-        for w in workers:
-            assert w.wait_for_output('Registered to', 60), w.output()
-        proc = run_cli(['run', spec, '--out', out, '--scheduler', address, '--batch', '1', '--json',
-                        '--no-figures'], procs, 'campaign')
-        wait_rows(out, 2, proc)
-        workers[0].kill()
-        assert proc.wait(120) == 0, proc.output()
-        assert workers[1].running
-    assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)
 
 
 @pytest.mark.ros
@@ -257,16 +209,56 @@ def worker_pids(pid: int) -> list[int]:
     return [k for k in kids if b'spawn_main' in Path(f'/proc/{k}/cmdline').read_bytes()]
 
 
+def rows_on_disk(out: Path) -> dict:
+    """Each finished row file's bytes and modification time."""
+    return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in (out / 'rows').glob('[0-9]*.json')}
+
+
 @pytest.mark.slow
-def test_a_killed_local_worker_is_replaced_and_loses_nothing(flown, tmp_path):
+def test_interrupted_campaign_resumes_through_lost_workers_to_the_same_table(flown, tmp_path):
+    """One campaign directory through every fault, each time resumed by the same command: Ctrl-C keeps the
+    finished runs; a resume whose local pool worker is SIGKILLed replaces it and loses nothing; runs removed
+    from DIR are flown again, and only they, by a real Dask cluster that loses a worker mid-campaign. The
+    table is the one flown without faults, row for row."""
     spec, _, rows = flown
     out = tmp_path / 'dir'
-    with ProcessSet() as procs:
-        proc = run_cli(['run', spec, '--out', out, '--workers', '2', '--batch', '1', '--json',
-                        '--no-figures'], procs, 'campaign')
+    args = ['run', spec, '--out', out, '--batch', '1', '--json', '--no-figures']
+    with ProcessSet(log_dir=tmp_path / 'logs') as procs:
+        proc = run_cli([*args, '--workers', '1'], procs, 'interrupted')
         wait_rows(out, 2, proc)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(60) == 130
+        assert 'run the same command to resume' in proc.output()
+        kept = rows_on_disk(out)
+        assert 2 <= len(kept) < 8
+
+        proc = run_cli([*args, '--workers', '2'], procs, 'worker_killed')
+        wait_rows(out, len(kept) + 1, proc)
         victims = worker_pids(proc.pid)
         assert victims, 'no pool workers found'
         os.kill(victims[0], signal.SIGKILL)
         assert proc.wait(120) == 0, proc.output()
-    assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)
+        assert json.loads(proc.output().strip().splitlines()[-1])['runs_flown_now'] == 8 - len(kept)
+        assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)
+
+        removed = ('000001.json', '000004.json', '000005.json', '000006.json')
+        for name in removed:
+            (out / 'rows' / name).unlink()
+        untouched = rows_on_disk(out)
+        port = free_port()
+        address = f'tcp://127.0.0.1:{port}'
+        procs.start([BIN / 'dask', 'scheduler', '--host', '127.0.0.1', '--port', port, '--no-dashboard'],
+                    name='scheduler')
+        workers = [procs.start([BIN / 'dask', 'worker', address, '--nthreads', '1', '--no-nanny',
+                                '--no-dashboard', '--name', f'w{k}'], name=f'worker{k}') for k in range(2)]
+        for w in workers:
+            assert w.wait_for_output('Registered to', 60), w.output()
+        proc = run_cli([*args, '--scheduler', address], procs, 'dask')
+        wait_rows(out, len(untouched) + 1, proc)
+        workers[0].kill()
+        assert proc.wait(120) == 0, proc.output()
+        assert workers[1].running
+        assert json.loads(proc.output().strip().splitlines()[-1])['runs_flown_now'] == len(removed)
+    now = rows_on_disk(out)
+    assert all(now[name] == untouched[name] for name in untouched)
+    assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)     # as if never stopped

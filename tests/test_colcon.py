@@ -2,16 +2,13 @@
 README's own ``colcon build`` line; an installed executable runs from the install tree the way
 ``ros2 run`` starts it, and the installed launch file names the installed executables.
 
-Also checks, when this interpreter's environment has flexsat_ros pip-installed, that the
-console scripts landed next to the interpreter (``pip install -e .``).
+(tests/test_packaging.py checks the pip install.)
 """
 import importlib
-import importlib.metadata
 import importlib.util
 import os
 import runpy
 import shutil
-import site
 import subprocess
 import sys
 import tempfile
@@ -167,14 +164,6 @@ def test_installed_nodes_fly_a_lockstep_run(colcon_install, procs, tmp_path):
     assert plant.wait(timeout=60) == 0, plant.output()
     # (a sample may time out while the reference is still starting on a loaded machine)
     assert 'run complete: cycles=100,' in plant.output(), plant.output()
-
-
-def test_pip_console_scripts_next_to_interpreter():
-    if not list(importlib.metadata.distributions(name=PKG, path=site.getsitepackages())):
-        pytest.skip('flexsat_ros is not pip-installed in this interpreter')
-    bindir = Path(sys.executable).parent
-    for exe in EXECUTABLES:
-        assert (bindir / exe).is_file(), f'pip did not install console script {bindir / exe}'
 
 
 def test_installed_launch_file_names_installed_executables(colcon_install, tmp_path, monkeypatch):

@@ -142,8 +142,9 @@ def test_margins_json_of_A1(capsys):
     assert cli.main(['margins', '--params-file', str(REPO / 'config' / 'A1.yaml'),
                      '-p', 'torque_delay:=0.001', '--rates', '100', '--gains=-1e5', '--no-sim', '--json']) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out['critical_delay_s'] == pytest.approx(mg.SampledLoop.from_params(A1).critical_delay())
-    assert out['delay_margin_s'] == pytest.approx(out['critical_delay_s'] - 0.001)
+    # the CLI prints what the library computes, by the same code (JSON round-trips a float): exact
+    assert out['critical_delay_s'] == mg.SampledLoop.from_params(A1).critical_delay()
+    assert out['delay_margin_s'] == out['critical_delay_s'] - 0.001
     assert out['unstable_without_delay'] is False and 'sim_delay_s' not in out
     assert out['table'] == [{'rate_hz': 100.0, 'ky_hat_initial': -1e5,
                              'critical_delay_s': out['critical_delay_s']}]

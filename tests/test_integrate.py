@@ -15,6 +15,7 @@ from flexsat_ros.model.loop import simulate
 from flexsat_ros.model.spacecraft import Spacecraft
 
 from nominal import DEFAULTS, NOMINAL  # noqa: E402
+from tolerance import EPS, assert_close  # noqa: E402
 
 TAU_D = DEFAULTS['disturbance_time_constant']
 
@@ -106,7 +107,9 @@ def test_disturbance_is_filtered_noise_held_exactly():
     for uk, wk in zip(u, w):
         X = integ.advance(X, float(uk), float(wk))
         d = a * d + (1 - a) * wk
-    assert X[-1] == pytest.approx(d, rel=1e-12)
+    # Both recursions are exact discretizations: each step rounds a few times (3 ulps of the series' scale,
+    # |d| <= max(|d0|, |w|), with expm's entries) and an error decays by exp(-step / tau) per step after it.
+    assert_close(X[-1], d, ulps=3 / (1 - math.exp(-T / 10 / tau)) + 3 / (1 - a), scale=max(0.7, np.abs(w).max()))
     np.testing.assert_allclose(X, ref, rtol=1e-6, atol=1e-9)
 
 
@@ -168,7 +171,8 @@ def test_energy_conserved_without_damping_or_torque(N, Omega, horizon):
 def test_energy_decreases_with_damping():
     """With CI > 0 the Jacobi integral falls (dE/dt = -p_dot' Cpp p_dot), never rises."""
     E, sc, _ = _energy_run(5, 0.05, 30.0, CI=NOMINAL.CI)
-    assert np.all(np.diff(E) < 1e-9 * abs(E[0]))
+    # never rises beyond the round-off of evaluating it, at the size of its terms (E itself is near 0 here)
+    assert np.all(np.diff(E) < 64 * EPS * _energy_scale(sc, excited_state(5, psi=0.3, psid=0.05, seed=5)))
     assert E[-1] < E[0] - 1e-3
 
 

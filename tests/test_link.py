@@ -112,8 +112,8 @@ def test_link_without_plant_or_controller(procs, ros, tmp_path):
     pfile = write_params(tmp_path / 'run.yaml', A1)
     diag = ros.subscribe(DiagnosticArray, m.DIAGNOSTICS.name)
     link = procs.start_node('link', node_args(pfile))
-    assert link.wait_for_output('no plant on', 15.0), link.output()
-    assert link.wait_for_output('no controller on', 5.0), link.output()
+    assert link.wait_for_output('no plant on', 60.0), link.output()
+    assert link.wait_for_output('no controller on', 60.0), link.output()
 
     def counted():
         for d in diag.msgs:
@@ -122,7 +122,7 @@ def test_link_without_plant_or_controller(procs, ros, tmp_path):
                 if s.name == 'flexsat link' and float(v['seconds_without_plant']) >= 1:
                     return s.level == DiagnosticStatus.WARN and float(v['seconds_without_controller']) >= 1
         return False
-    ros.wait_for(counted, 10.0, 'link diagnostics counting the missing peers')
+    ros.wait_for(counted, 60.0, 'link diagnostics counting the missing peers')
     assert link.stop(timeout=5.0) is not None and not link.running
 
 

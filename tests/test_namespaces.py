@@ -70,6 +70,7 @@ def test_two_spacecraft_in_namespaces_fly_their_own_parameters(procs, tmp_path):
         assert info.topics[f'/{ns}/flexsat/torque'].message_count >= 50
         recorded, _ = bag_run.load(str(tmp_path / ns))
         offline = report.from_loop(simulate(values))
-        np.testing.assert_allclose(recorded.ky_hat, offline.ky_hat, rtol=1e-9, err_msg=ns)
-        np.testing.assert_allclose(recorded.u, offline.u, rtol=1e-9, atol=1e-12, err_msg=ns)
-        np.testing.assert_allclose(recorded.psi, offline.psi, rtol=1e-9, atol=1e-15, err_msg=ns)
+        # the nodes make the offline loop's calls on float64 messages: the same numbers, bit for bit
+        np.testing.assert_array_equal(recorded.ky_hat, offline.ky_hat, err_msg=ns)
+        np.testing.assert_array_equal(recorded.u, offline.u, err_msg=ns)
+        np.testing.assert_array_equal(recorded.psi, offline.psi, err_msg=ns)

@@ -257,8 +257,9 @@ def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
             u = torque.wait_stamp(t, 10.0).wrench.torque.z
             st = state.wait_stamp(t, 10.0)
             deviations.append(abs(u - expected.u) / max(abs(expected.u), 1e-300))
-            assert u == pytest.approx(expected.u, rel=1e-12, abs=0.0), k
-            assert dict(zip(st.name, st.position))['ky_hat'] == pytest.approx(expected.ky_hat, rel=1e-12)
+            # the node's AdaptiveLaw on the same float64 inputs and gains: the same numbers, bit for bit
+            assert u == expected.u, k
+            assert dict(zip(st.name, st.position))['ky_hat'] == expected.ky_hat, k
             if event is not None:
                 effects[event] = abs(u - u_without) / abs(u_without)
                 assert effects[event] > 1e-6, f'{event} made no visible difference at sample {k}'

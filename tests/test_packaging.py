@@ -1,10 +1,12 @@
-"""Packaging without colcon: `pip install -e .` in a venv that already has `wheel`, node --help,
+"""Packaging without colcon: the suite's own `pip install -e .` (made with `wheel` present), node --help,
 and launch/sil.launch.py read without the launch packages (tests/test_colcon.py covers colcon).
 """
 import ast
+import importlib.metadata
+import importlib.util
 import os
 import runpy
-import shutil
+import site
 import subprocess
 import sys
 import tempfile
@@ -18,35 +20,23 @@ from flexsat_ros.tools import sil
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH = REPO / 'launch' / 'sil.launch.py'
-SOURCES = ('pyproject.toml', 'setup.py', 'setup.cfg', 'package.xml', 'resource', 'flexsat_ros', 'config',
-           'launch')
 CONSOLE_SCRIPTS = ('flexsat', *interface.NODES)
 
 
-@pytest.mark.slow
-def test_pip_editable_install_with_wheel_present_puts_the_commands_in_bin(tmp_path):
-    """pip 23.2 with setuptools 65 and `wheel` importable takes `setup.py develop` unless
-    pyproject.toml names a build system; there setup.cfg's [develop] script_dir would put the
-    commands in venv/lib/flexsat_ros. The PEP 660 path must put them in venv/bin."""
-    src = tmp_path / 'src'
-    src.mkdir()
-    ignore = shutil.ignore_patterns('__pycache__', '*.pyc', '*.egg-info')
-    for name in SOURCES:
-        path = REPO / name
-        (shutil.copytree(path, src / name, ignore=ignore) if path.is_dir()
-         else shutil.copy2(path, src / name))
-    venv = tmp_path / 'venv'
-    subprocess.run([sys.executable, '-m', 'venv', str(venv)], check=True, timeout=120)
-    python = venv / 'bin' / 'python'
-    pip = [str(python), '-m', 'pip', 'install', '--disable-pip-version-check', '-q']
-    subprocess.run([*pip, 'wheel'], check=True, timeout=120, capture_output=True)
-    run = subprocess.run([*pip, '--no-deps', '-e', str(src)], timeout=300, capture_output=True,
-                         text=True)
-    assert run.returncode == 0, run.stdout + run.stderr
-    missing = [exe for exe in CONSOLE_SCRIPTS if not os.access(venv / 'bin' / exe, os.X_OK)]
-    assert not missing, f'not in {venv}/bin: {missing}; {venv}/lib holds {os.listdir(venv / "lib")}'
-    assert not (venv / 'lib' / 'flexsat_ros').exists()
-    assert f'#!{python}' in (venv / 'bin' / 'flexsat').read_text().splitlines()[0]
+def test_the_suites_own_editable_install_put_the_commands_in_bin():
+    """pip 23.2 with setuptools 65 and `wheel` importable takes `setup.py develop` unless pyproject.toml
+    names a build system; there setup.cfg's [develop] script_dir would put the commands in
+    venv/lib/flexsat_ros. scripts/run_tests installs `wheel` first and then the package with `pip install
+    -e`, so the environment this test runs in was made that way: the PEP 660 path put them in bin/."""
+    if importlib.util.find_spec('wheel') is None:
+        pytest.skip('wheel is not installed in this interpreter (scripts/run_tests installs it first)')
+    if not list(importlib.metadata.distributions(name='flexsat_ros', path=site.getsitepackages())):
+        pytest.skip('flexsat_ros is not pip-installed in this interpreter')
+    prefix = Path(sys.prefix)
+    missing = [exe for exe in CONSOLE_SCRIPTS if not os.access(prefix / 'bin' / exe, os.X_OK)]
+    assert not missing, f'not in {prefix}/bin: {missing}; {prefix}/lib holds {os.listdir(prefix / "lib")}'
+    assert not (prefix / 'lib' / 'flexsat_ros').exists()
+    assert (prefix / 'bin' / 'flexsat').read_text().splitlines()[0] == f'#!{prefix / "bin" / "python"}'
 
 
 @pytest.mark.ros

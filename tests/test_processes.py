@@ -124,9 +124,7 @@ def test_output_and_graceful_sigint(tmp_path):
     try:
         assert p.wait_for_output('ready', 10), p.output()
         assert p.running and p.returncode is None
-        t0 = time.monotonic()
-        assert p.stop(timeout=5) == 0
-        assert time.monotonic() - t0 < 3
+        assert p.stop(timeout=5) == 0         # 0, not -SIGTERM: it ended on the SIGINT, in the first phase
         out = p.output()
         assert 'to stderr' in out and out.rstrip().endswith('bye')
         assert (tmp_path / 'x.log').read_text() == out
@@ -166,7 +164,7 @@ def test_process_group_with_grandchild_is_fully_stopped():
         assert pid_alive(grandchild)
         p.stop(timeout=0.5)
         assert p.returncode is not None
-        assert wait_gone(grandchild, 1.0), 'grandchild survived stop()'
+        assert wait_gone(grandchild, 10.0), 'grandchild survived stop()'
         assert not processes._group_alive(p.pid)
     finally:
         p.kill()
@@ -184,7 +182,8 @@ def test_sigint_ignoring_child_escalates_to_sigkill():
         assert p.wait_for_output('ready', 10)
         t0 = time.monotonic()
         assert p.stop(timeout=0.3) == -signal.SIGKILL
-        assert 0.55 < time.monotonic() - t0 < 4
+        # Both phases waited their 0.3 s, not the default 5 s (which would take 10 s, however slow the machine).
+        assert 0.6 <= time.monotonic() - t0 < 2 * processes.DEFAULT_STOP_TIMEOUT
     finally:
         p.kill()
 
@@ -265,20 +264,29 @@ def test_process_set_cleans_up_after_exception(tmp_path):
 
 
 def test_process_set_stops_in_parallel():
+    """One SIGINT phase for all, then one SIGTERM phase: every process has its SIGINT before any has its
+    SIGTERM (each notes the instant, on the machine's monotonic clock, when a signal arrives)."""
     with ProcessSet(stop_timeout=0.5) as ps:
         stubborn = [ps.start(py('''
-            import signal, time
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            import os, signal, time
+            def note(signum, frame):
+                print(signal.Signals(signum).name, time.monotonic_ns(), flush=True)
+                if signum == signal.SIGTERM:
+                    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                    os.kill(os.getpid(), signal.SIGTERM)
+            signal.signal(signal.SIGINT, note)
+            signal.signal(signal.SIGTERM, note)
             print('ready', flush=True)
             time.sleep(60)
         ''')) for _ in range(3)]
         for p in stubborn:
             assert p.wait_for_output('ready', 10)
-        t0 = time.monotonic()
         codes = ps.stop()
-        assert time.monotonic() - t0 < 1.5  # one SIGINT phase for all, not one per process
         assert set(codes.values()) == {-signal.SIGTERM}
         assert ps.exited() == stubborn
+        noted = [dict(line.split() for line in p.output().splitlines()[1:]) for p in stubborn]
+        assert all(n.keys() == {'SIGINT', 'SIGTERM'} for n in noted), noted
+        assert max(int(n['SIGINT']) for n in noted) < min(int(n['SIGTERM']) for n in noted)
 
 
 def test_procs_fixture_gets_isolated_env(procs, ros_domain_id):

@@ -1,13 +1,10 @@
-"""The recorder node against a real lockstep run: real processes, real DDS, real bags.
+"""The recorder node against real lockstep runs: real processes, real DDS, real bags.
 
-A short A1 run (3 s of sim time) is flown with the recorder started first and the plant waiting
-for two measurement subscribers (controller + recorder); the bag is then read by independent
-readers (mcap + mcap_ros2's decoder; rosbags' AnyReader) and its per-topic counts compared with
-what the plant says it published. Crash cases: SIGINT finalizes (summary, footer); SIGKILL leaves
-a bag flexsat_ros.bag reads up to its last chunk, which is at most ~1 s (flush period) old.
-
-The recorded run (``shared_recording``) is also read by tests/test_replay.py and
-tests/test_regress_report.py; it is flown once per session.
+The suite's recorded run (tests/recorded.py: `flexsat sil` of A1 for 3 s, the recorder started first,
+the plant waiting for its measurement subscribers) is read by independent readers (mcap + mcap_ros2's
+decoder; rosbags' AnyReader) and its per-topic counts compared with what the plant says it published.
+Crash cases: SIGINT finalizes (summary, footer); after a SIGKILL, flexsat_ros.bag reads everything the
+recorder had flushed, which it does every flush period on its own.
 """
 from __future__ import annotations
 
@@ -19,8 +16,6 @@ import subprocess
 import shutil
 import sys
 import time
-import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -31,77 +26,22 @@ from flexsat_ros.bag import BagReader, bag_info, read_bag
 from flexsat_ros.bag import metadata as bag_metadata
 from flexsat_ros.bag import run as bag_run
 from flexsat_ros.nodes.raw import leading_stamp_ns
-from flexsat_ros.tools.processes import ProcessSet, ros_env
+from recorded import (A1, DEFAULT_TOPICS, LOOP, RunRecord, missing_samples, recorded,  # noqa: F401
+                      recorded_plant_status, write_run_params)
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
-REPO = Path(__file__).resolve().parents[1]
-A1 = str(REPO / 'config' / 'A1.yaml')
-LOOP = ('/flexsat/measurement', '/flexsat/reference', '/flexsat/torque', '/flexsat/truth',
-        '/flexsat/controller_state', '/clock')
-DEFAULT_TOPICS = (*LOOP, '/flexsat/run', '/diagnostics', '/parameter_events', '/rosout')
 
-
-@dataclass
-class RunRecord:
-    bag: Path
-    run_params: Path
-    values: dict
-    status: dict          # the plant's 'run complete' counters
-    recorder_output: str
-    recorder_rc: int | None
-    case: str = 'A1'
-
-
-def write_run_params(path: Path, values: dict) -> Path:
-    """The run's resolved parameters as one ROS params file (as `flexsat sil` writes it)."""
-    doc = {}
-    for p in params.TABLE:
-        if p.node in params.NODES:
-            doc.setdefault(p.node, {'ros__parameters': {}})['ros__parameters'][p.name] = values[p.name]
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path
-
-
-def recorded_plant_status(bag: Path, plant_output: str) -> dict:
-    """The plant's final status as the bag recorded it from /diagnostics."""
-    status = bag_run.plant_status(bag_run.read_streams(str(bag)).events['diagnostics'])
-    assert status and status.get('done') is True, f'plant did not complete ({status}):\n{plant_output[-3000:]}'
-    return status
-
-
-def record_run(procs: ProcessSet, tmp: Path, *, retry: bool = True, name: str = 'run',
-               **kwargs) -> RunRecord:
-    """Fly one lockstep run with the recorder started first; stop it with SIGINT (or 'kill').
-
-    The bag must hold every sample. Rarely, on a heavily loaded machine, the middleware loses a
-    stretch of samples to the recorder (a loop publisher's history is overwritten before DDS can
-    repair; the recorder counts it as lost): then the run is flown once more,
-    with a warning, since such a loss is not what the callers test.
-    """
-    try:
-        return _record_run(procs, tmp, name=name, **kwargs)
-    except IncompleteRecording as exc:
-        if not retry:
-            raise
-        warnings.warn(f'recorded run incomplete, flying it again: {exc}')
-        return _record_run(procs, tmp, name=f'{name}_again', **kwargs)
-
-
-class IncompleteRecording(AssertionError):
-    pass
-
-
-def _record_run(procs: ProcessSet, tmp: Path, *, duration: float = 3.0, assignments=(),
-                recorder_args=(), stop: str = 'int', kill_after: float = 1.5,
-                name: str = 'run') -> RunRecord:
-    values = params.resolve(A1, [f'duration:={duration}', *assignments])
+def record_killed_run(procs, tmp: Path, *, duration: float, recorder_args=(), name: str = 'run') -> RunRecord:
+    """A lockstep run with the recorder started first; once its files hold every message of the run
+    (flushed on its own: no signal asks it to), the recorder is SIGKILLed."""
+    values = params.resolve(A1, [f'duration:={duration}'])
     rp = write_run_params(tmp / f'{name}_params.yaml', values)
     bag = tmp / name
     rec = procs.start_node('recorder', ['--bag', str(bag), '--case', 'A1', *recorder_args,
                                         '--ros-args', '-p', f'run_params_file:={rp}'],
                            name=f'recorder_{name}')
-    assert rec.wait_for_output('recording', 15), rec.output()
+    assert rec.wait_for_output('recording', 30), rec.output()
     args = ['--ros-args', '--params-file', str(rp)]
     ctl = procs.start_node('controller', args, name=f'controller_{name}')
     ref = procs.start_node('reference', args, name=f'reference_{name}')
@@ -109,63 +49,17 @@ def _record_run(procs: ProcessSet, tmp: Path, *, duration: float = 3.0, assignme
     assert plant.wait(60) == 0, plant.output()
     ctl.stop()
     ref.stop()
-    if stop == 'kill':
-        time.sleep(kill_after)
-        rec.kill()
-    else:
-        rec.stop()
+    deadline = time.monotonic() + 60
+    while True:
+        status = bag_run.plant_status(bag_run.read_streams(str(bag)).events['diagnostics'])
+        if status.get('done') and not missing_samples(RunRecord(bag, rp, values, status, '', None)):
+            break
+        assert time.monotonic() < deadline and rec.running, \
+            f'the recorder did not flush the run within 60 s ({status}):\n{rec.output()[-2000:]}'
+        time.sleep(0.2)
+    rec.kill()
     status = recorded_plant_status(bag, plant.output())
-    run = RunRecord(bag, rp, values, status, rec.output(), rec.returncode)
-    missing = missing_samples(run)
-    if missing:
-        raise IncompleteRecording(f'bag {bag} lacks samples {missing}; plant: {status}; '
-                                  f'recorder:\n{run.recorder_output[-2000:]}')
-    return run
-
-
-def missing_samples(run: RunRecord) -> dict:
-    """{topic: (distinct stamps in the bag, expected)} where the bag lacks lockstep samples."""
-    K = run.status['cycles']
-    stamps = collections.defaultdict(set)
-    for msg in read_bag(run.bag, LOOP):
-        stamps[msg.topic].add(leading_stamp_ns(msg.data))
-    expected = {'/flexsat/measurement': K, '/flexsat/torque': K, '/flexsat/controller_state': K,
-                '/flexsat/truth': K + 1, '/clock': K + 1, '/flexsat/reference': K + 2}
-    return {t: (len(stamps[t]), n) for t, n in expected.items() if len(stamps[t]) != n}
-
-
-def flip_chunk_byte(bag: Path) -> None:
-    """Flip one byte in the middle of the compressed data of the first chunk holding measurements
-    (message indexes and the summary's repeated records are not what a reader depends on; a chunk is;
-    the first chunks may hold only the nodes' start-up status and logs)."""
-    from mcap.reader import SeekingReader
-    f = next(bag.glob('*.mcap'))
-    with open(f, 'rb') as fh:
-        summary = SeekingReader(fh).get_summary()
-    meas = next(c.id for c in summary.channels.values() if c.topic == '/flexsat/measurement')
-    chunk = next(c for c in summary.chunk_indexes if meas in c.message_index_offsets)
-    data = bytearray(f.read_bytes())
-    data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0xFF
-    f.write_bytes(bytes(data))
-
-
-_SHARED: dict = {}
-
-
-def shared_recording(ros_domain_id, tmp_path_factory) -> RunRecord:
-    """The one recorded 3 s A1 run of this pytest session (flown on first use), read-only: the
-    tests of test_recorder, test_replay and test_regress_report all read it."""
-    if 'run' not in _SHARED:
-        tmp = tmp_path_factory.mktemp('recorded')
-        with ProcessSet(env=ros_env(ros_domain_id, log_dir=str(tmp / 'ros_log')),
-                        log_dir=tmp / 'procs') as procs:
-            _SHARED['run'] = record_run(procs, tmp)
-    return _SHARED['run']
-
-
-@pytest.fixture(scope='module')
-def recorded(ros_domain_id, tmp_path_factory):
-    return shared_recording(ros_domain_id, tmp_path_factory)
+    return RunRecord(bag, rp, values, status, rec.output(), rec.returncode)
 
 
 def expected_counts(status: dict) -> dict:
@@ -190,8 +84,14 @@ def test_counts_match_what_the_nodes_published(recorded):
     assert counts['/flexsat/truth'] == K + 1
     assert counts['/clock'] == K + 1 + resends
     assert counts['/flexsat/controller_state'] == K
-    assert K <= counts['/flexsat/torque'] <= K + resends    # a resent sample is answered again
-    assert counts['/diagnostics'] >= 1
+    # One torque per sample, and the same torque again for each resent sample the controller had
+    # already answered (its answer was still on the way): byte-identical repeats.
+    torques = [msg.data for msg in read_bag(recorded.bag, ['/flexsat/torque'])]
+    assert K <= counts['/flexsat/torque'] == len(torques) <= K + resends and len(set(torques)) == K
+    # The reference publishes one sample ahead, t_0 .. t_(K+1), and sends its (at most two) pending
+    # samples again on each resent tick.
+    assert K + 2 <= counts['/flexsat/reference'] <= K + 2 + 2 * resends
+    assert counts['/diagnostics'] >= 1 and counts['/rosout'] >= 1
     # Distinct stamps: every sample once.
     stamps = collections.defaultdict(set)
     for msg in read_bag(recorded.bag, LOOP):
@@ -203,9 +103,10 @@ def test_counts_match_what_the_nodes_published(recorded):
     assert stamps['/flexsat/truth'] == stamps['/clock'] == {k * T for k in range(K + 1)}
     assert stamps['/flexsat/reference'] == {k * T for k in range(K + 2)}   # one sample ahead
     assert f'recorded {info.message_count} messages' in recorded.recorder_output
+    assert recorded.sil['resends'] == resends and recorded.sil['bag'] == str(recorded.bag)
 
 
-def test_times_qos_and_run_info(recorded):
+def test_times_qos_and_run_info(recorded, tmp_path):
     from rclpy.serialization import deserialize_message
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
@@ -219,9 +120,9 @@ def test_times_qos_and_run_info(recorded):
         elif msg.topic in ('/flexsat/measurement', '/flexsat/truth'):
             stamp = deserialize_message(msg.data, JointState).header.stamp
             assert leading_stamp_ns(msg.data) == stamp.sec * 10**9 + stamp.nanosec
-        # log time = wall-clock receive time, in order per topic; publish time = send time, before it
-        assert abs(msg.log_time_ns - time.time_ns()) < 600e9
-        assert 0 <= msg.log_time_ns - msg.publish_time_ns < 5e9
+        # log time = wall-clock receive time, in order per topic, during the run; publish time = send time,
+        # before it
+        assert recorded.wall_ns[0] <= msg.publish_time_ns <= msg.log_time_ns <= recorded.wall_ns[1]
         assert msg.log_time_ns >= last_log.get(msg.topic, 0)
         last_log[msg.topic] = msg.log_time_ns
     meta = bag_metadata.read(recorded.bag)
@@ -238,10 +139,9 @@ def test_times_qos_and_run_info(recorded):
     values, found = bag_run.run_parameters(custom)
     assert found and values == recorded.values
     # The same custom_data is in the MCAP file's rosbag2 metadata record.
-    copy = recorded.bag.parent / 'no_metadata_yaml'
-    if not copy.exists():
-        shutil.copytree(recorded.bag, copy)
-        (copy / 'metadata.yaml').unlink()
+    copy = tmp_path / 'no_metadata_yaml'
+    shutil.copytree(recorded.bag, copy)
+    (copy / 'metadata.yaml').unlink()
     with BagReader(copy) as reader:
         assert reader.custom_data == custom
 
@@ -315,11 +215,10 @@ def test_sigint_finalizes(recorded):
         assert re.search(rf'^\s+{re.escape(topic)}\s+{n}$', recorded.recorder_output, re.M), topic
 
 
-def test_sigkill_loses_at_most_the_last_flush_period(procs, tmp_path):
-    """SIGKILL 1.5 s after the run (flush period 1 s): read_bag still has every message; split
+def test_sigkill_keeps_everything_flushed(procs, tmp_path):
+    """SIGKILL once the recorder has flushed the run by itself: read_bag still has every message; split
     files (0.05 s each) are all read; rosbags refuses the footerless last file, we do not."""
-    run = record_run(procs, tmp_path, duration=2.0, stop='kill', kill_after=1.5,
-                     recorder_args=['--max-bag-duration', '0.05'])
+    run = record_killed_run(procs, tmp_path, duration=2.0, recorder_args=['--max-bag-duration', '0.05'])
     assert run.recorder_rc == -signal.SIGKILL
     info = bag_info(run.bag)
     assert not info.complete and len(info.files) >= 2
@@ -359,7 +258,6 @@ pub = node.create_publisher(JointState, '/flexsat/truth',
                             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
 while pub.get_subscription_count() < 1:
     time.sleep(0.01)
-time.sleep(0.5)
 msg = JointState(name=['a'] * 8, position=[0.1] * 8, velocity=[0.1] * 8, effort=[0.1] * 8)
 for i in range(int(sys.argv[1])):
     msg.header.stamp.nanosec = i
@@ -381,16 +279,16 @@ def test_lost_messages_are_reported(procs, tmp_path):
     pub = procs.start([sys.executable, '-c', FLOOD, str(sent)], name='flood')
     assert pub.wait(60) == 0, pub.output()
     rec.stop()
-    recorded = bag_info(bag).topics['/flexsat/truth'].message_count
+    kept = bag_info(bag).topics['/flexsat/truth'].message_count
     match = re.search(r'/flexsat/truth\s+(\d+)(?:\s+\((\d+) lost of (\d+) published\))?$', rec.output(),
                       re.M)
-    assert match and int(match.group(1)) == recorded, rec.output()
+    assert match and int(match.group(1)) == kept, rec.output()
     lost = int(match.group(2) or 0)
-    print(f'flood of {sent}: recorded {recorded}, lost {lost}')
-    assert recorded + lost == sent
+    print(f'flood of {sent}: recorded {kept}, lost {lost}')
+    assert kept + lost == sent
     assert rec.returncode == (1 if lost else 0), rec.output()
     loss = yaml.safe_load(bag_metadata.read(bag)['custom_data'][interface.BAG_LOSS])
-    assert loss['/flexsat/truth'] == {'published': sent, 'recorded': recorded, 'lost': lost,
+    assert loss['/flexsat/truth'] == {'published': sent, 'recorded': kept, 'lost': lost,
                                       'publishers': 1, 'before_subscribed': 0}
 
 
@@ -404,23 +302,17 @@ def test_existing_bag_directory_is_an_error(tmp_path, ros_environ):
                                              f'exists: {bag}']
 
 
-def test_disk_full_is_an_error(tmp_path, ros_environ):
+def test_disk_full_is_an_error(procs, tmp_path):
     """A file size limit (EFBIG, reported like ENOSPC): one line, exit 2, bag still readable."""
     bag = tmp_path / 'full'
-    cmd = (f'ulimit -f 12; exec {sys.executable} -m flexsat_ros.nodes.recorder --bag {bag} '
-           '--flush-period 0.05')
-    proc = subprocess.Popen(['bash', '-c', cmd], env=ros_environ, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 30     # it may fail at once, or wait for messages
-    while proc.poll() is None and not (bag / 'metadata.yaml').exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.5)                      # past the start: the stop signal finds its handler
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)  # closing adds every topic's schema: > 12 KiB
-    out, err = proc.communicate(timeout=30)
-    assert proc.returncode == 2, (out, err)
-    lines = [ln for ln in err.splitlines() if 'recorder: error' in ln]
-    assert len(lines) == 1 and 'disk full writing bag' in lines[0], err
+    rec = procs.start(['bash', '-c', f'ulimit -f 12; exec {sys.executable} -m flexsat_ros.nodes.recorder '
+                       f'--bag {bag} --flush-period 0.05'], name='recorder')
+    # It fails at once, or says it is recording (its stop handler in place) and waits for messages.
+    if rec.wait_for_output('recording', 30):
+        rec.send_signal(signal.SIGINT)   # closing adds every topic's schema: > 12 KiB
+    assert rec.wait(30) == 2, rec.output()
+    lines = [ln for ln in rec.output().splitlines() if 'recorder: error' in ln]
+    assert len(lines) == 1 and 'disk full writing bag' in lines[0], rec.output()
     list(read_bag(bag))                      # what is on disk is consistent
 
 

@@ -11,10 +11,8 @@ import json
 import shutil
 import subprocess
 import sys
-import time
 
 import pytest
-import yaml
 
 from flexsat_ros import interface as m
 from flexsat_ros import params
@@ -22,14 +20,10 @@ from flexsat_ros.bag import BagWriter, read_bag
 from flexsat_ros.bag import run as bag_run
 from flexsat_ros.tools import cli
 from rosclient import ros  # noqa: F401  (fixture)
-from test_recorder import flip_chunk_byte, A1, REPO, shared_recording, write_run_params
+from recorded import A1, REPO, flip_chunk_byte, recorded, write_run_params  # noqa: F401  (fixture)
+from tolerance import assert_close, metric_scale
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
-
-
-@pytest.fixture(scope='module')
-def recorded(ros_domain_id, tmp_path_factory):
-    return shared_recording(ros_domain_id, tmp_path_factory)
 
 
 def flexsat(env, *args, timeout=120):
@@ -119,7 +113,12 @@ def test_report_equals_sim(recorded, capsys):
         got = from_bag[key]
         for a, b in zip(got if isinstance(got, list) else [got],
                         value if isinstance(value, list) else [value]):
-            assert a == pytest.approx(b, rel=1e-12, abs=1e-15), key
+            # the run repeats simulate()'s arithmetic: the same numbers, but for the tip (summed in another
+            # order: a few ulps of the tip's peak)
+            if 'tip' in key:
+                assert_close(a, b, ulps=16, scale=metric_scale(from_sim, key), err_msg=key)
+            else:
+                assert a == b, key
             worst = max(worst, abs(a - b) / max(abs(b), 1e-300))
     print(f'report vs sim: largest relative difference {worst:.3g}')
 
@@ -155,10 +154,10 @@ def test_report_errors(recorded, tmp_path, capsys):
 
 
 # --- runs the live controller changed, and runs cut short -------------------------------------------
-def fly(procs, tmp_path, name: str, duration: float, during=None, recorder_args=(), subscribers=2):
-    """A lockstep A1 run recorded; ``during(recorder)`` runs while the plant flies (if it returns True,
-    the run is stopped there). Returns the bag."""
-    values = params.resolve(A1, [f'duration:={duration}'])
+def fly(procs, tmp_path, name: str, duration: float, during, recorder_args=(), assignments=(),
+        reference_args=()):
+    """A lockstep A1 run recorded; ``during(recorder)`` runs while the plant flies. Returns the bag."""
+    values = params.resolve(A1, [f'duration:={duration}', *assignments])
     rp = write_run_params(tmp_path / f'{name}.yaml', values)
     bag = tmp_path / name
     rec = procs.start_node('recorder', ['--bag', str(bag), '--case', 'A1', *recorder_args,
@@ -166,51 +165,81 @@ def fly(procs, tmp_path, name: str, duration: float, during=None, recorder_args=
     assert rec.wait_for_output('recording', 30), rec.output()
     args = ['--ros-args', '--params-file', str(rp)]
     procs.start_node('controller', args, name=f'ctl_{name}')
-    procs.start_node('reference', args, name=f'ref_{name}')
-    plant = procs.start_node('plant', [*args, '-p', f'min_subscribers:={subscribers}'], name=f'plant_{name}')
-    if not (during is not None and during(rec)):
-        assert plant.wait(120) == 0, plant.output()
+    procs.start_node('reference', [*args, *reference_args], name=f'ref_{name}')
+    plant = procs.start_node('plant', [*args, '-p', 'min_subscribers:=2'], name=f'plant_{name}')
+    during(rec)
+    assert plant.wait(120) == 0, plant.output()
     procs.stop()
     return bag
 
 
+class ReferenceRelay:
+    """The reference node's samples (remapped to ``HELD``) passed on to the controller on flexsat/reference,
+    except those stamped in ``hold``, each kept until :meth:`release`: the controller cannot answer that
+    sample meanwhile, so the loop waits there (as for any slow node)."""
+    HELD = 'flexsat/reference_held'
+
+    def __init__(self, ros, hold):
+        from geometry_msgs.msg import Vector3Stamped
+        from flexsat_ros.nodes.qos import LOOP_QOS
+        self.ros, self.hold, self.held, self.released = ros, set(hold), {}, set()
+        self.pub = ros.node.create_publisher(Vector3Stamped, m.REFERENCE.name, LOOP_QOS)
+        self.sub = ros.node.create_subscription(Vector3Stamped, self.HELD, self._on_reference, LOOP_QOS)
+
+    def _on_reference(self, msg) -> None:
+        t = m.to_ns(msg.header.stamp)
+        with self.ros._cond:
+            if t in self.hold and t not in self.released:
+                self.held.setdefault(t, msg)
+                self.ros._cond.notify_all()
+                return
+        self.pub.publish(msg)
+
+    def release(self, t: int) -> None:
+        with self.ros._cond:
+            self.released.add(t)
+            msg = self.held[t]
+        self.pub.publish(msg)
+
+
 def test_regress_applies_two_live_gain_changes_at_their_samples(procs, ros, tmp_path, capsys):
-    """gamma and lam set on the live controller mid-run: the recorded /parameter_events put them at the
-    samples where the controller took them, and regress reproduces every torque exactly."""
-    from sensor_msgs.msg import JointState
-    meas = ros.subscribe(JointState, '/flexsat/measurement')   # the plant waits for us too
+    """gamma and lam set on the live controller mid-run (through the parameter services `ros2 param set`
+    uses): the recorded /parameter_events put them at the samples where the controller took them, and
+    regress reproduces every torque exactly. The reference reaches the controller through this test, which
+    holds a chosen sample's until the change is made: the changes land mid-run however fast the loop flies."""
+    changes = {1_000_000_000: ('gamma', 0.03), 2_000_000_000: ('lam', 80.0)}      # at t = 1 s and 2 s
+    relay = ReferenceRelay(ros, changes)
 
     def change_gains(_rec):
-        for at, name, value in ((1.0, 'gamma', 0.03), (2.0, 'lam', 80.0)):
-            ros.wait_for(lambda: meas.snapshot() and m.to_ns(meas.snapshot()[-1].header.stamp) >= at * 1e9,
-                         60, f'sim time {at} s')
+        for t, (name, value) in changes.items():
+            ros.wait_for(lambda: t in relay.held, 60, f'the reference stamped {t} ns')
             assert ros.set('controller', name, value).successful
-    # 30 s of sim time (2-3 s of wall time): room for a loaded test executor to make both changes mid-run.
-    bag = fly(procs, tmp_path, 'live', 30.0, change_gains, subscribers=3)
+            relay.release(t)
+    bag = fly(procs, tmp_path, 'live', 3.0, change_gains, assignments=['torque_timeout:=60.0'],
+              reference_args=['-r', f'{m.REFERENCE.name}:={ReferenceRelay.HELD}'])
     capsys.readouterr()
     assert cli.main(['regress', str(bag), '--json']) == 0
     out = json.loads(capsys.readouterr().out)
     print(out)
     assert out['parameter_changes'] == 2 and out['max_abs_deviation'] == 0.0
-    assert out['samples'] == 3000 and not out['partial']
+    assert out['samples'] == 300 and not out['partial']
+    assert cli.main(['regress', str(bag), '-p', 'gamma:=0.01']) == 1     # (-p: the recorded changes not applied)
 
 
-def test_interrupted_run_is_partial(procs, tmp_path, capsys):
-    """The recorder stopped (SIGINT) while the plant flies: the bag is finished but partial; report says
-    why, regress refuses it (exit 4) unless told to accept it."""
+def test_interrupted_run_is_partial(procs, ros, tmp_path, capsys):
+    """The recorder stopped (SIGINT) while the plant flies (held at t = 1 s until then): the bag is finished
+    but partial; report says why, regress refuses it (exit 4) unless told to accept it."""
+    relay = ReferenceRelay(ros, [1_000_000_000])
+
     def stop_early(rec):
-        meta = tmp_path / 'cut' / 'metadata.yaml'
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if meta.exists() and (yaml.safe_load(meta.read_text())['rosbag2_bagfile_information']
-                                  ['message_count'] > 300):
-                break
-            time.sleep(0.02)
+        ros.wait_for(lambda: relay.held, 60, 'the reference stamped 1 s')
         rec.stop()
         assert rec.returncode == 0, rec.output()
         assert 'run partial: stopped before the plant finished' in rec.output()
-        return True
-    bag = fly(procs, tmp_path, 'cut', 20.0, stop_early, recorder_args=['--flush-period', '0.05'])
+        relay.release(1_000_000_000)
+    bag = fly(procs, tmp_path, 'cut', 3.0, stop_early, recorder_args=['--flush-period', '0.05'],
+              assignments=['torque_timeout:=60.0'],
+              reference_args=['-r', f'{m.REFERENCE.name}:={ReferenceRelay.HELD}'])
     capsys.readouterr()
     assert cli.main(['report', str(bag), '--json']) == 0
     out = json.loads(capsys.readouterr().out)

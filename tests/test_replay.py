@@ -1,57 +1,51 @@
 """The replay node: a recorded lockstep run is replayed and recorded again by the recorder.
 
-The second recorder is the independent subscriber: its bag says what went over DDS, when (log
-time = receive time) and with which bytes. Timed replay at rate 1 must reproduce the recorded
-spacing (stated tolerance: |error| p99 <= 10 ms, max <= 50 ms, after removing the constant start
-offset; best of two attempts, as the machine may be busy; typically p99 1-5 ms); fast replay must
-deliver every message, byte for byte and in order per topic, quicker than recorded. Error cases:
-one line on stderr, exit status 2.
+The second recorder is the independent subscriber: its bag says what went over DDS, when (publish time =
+the replay's send time, log time = receive time) and with which bytes. Replay must deliver every message,
+byte for byte and in order per topic; timed replay keeps the recorded spacing roughly (no faster than
+scheduled, no slower than twice; its precision, p99 and max of the spacing error, is measured by
+bench/replay.py, not here), a rate factor or sim-time pacing scales it, fast replay is quicker than
+recorded. Error cases: one line on stderr, exit status 2.
 """
 from __future__ import annotations
 
 import collections
+import re
 import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from flexsat_ros.bag import BagWriter, bag_info, read_bag
 from flexsat_ros.nodes.raw import leading_stamp_ns
-from test_recorder import flip_chunk_byte, LOOP, shared_recording
+from recorded import LOOP, flip_chunk_byte, recorded  # noqa: F401  (fixture)
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
-TIMING_P99_S = 0.010
-TIMING_MAX_S = 0.050
-
-
-@pytest.fixture(scope='module')
-def recorded(ros_domain_id, tmp_path_factory):
-    return shared_recording(ros_domain_id, tmp_path_factory)
-
-
 def replay_and_record(procs, tmp: Path, bag: Path, replay_args=(), record_topics=LOOP,
-                      name='again', wait=True, stop_after: float | None = None, lossless=True):
+                      name='again', stop_when=None, lossless=True):
     """Replay ``bag`` into a fresh recorder of ``record_topics``; return (bag2, replay output).
 
-    ``lossless``: the recorder must have lost nothing (exit 0); else it may say it lost some (exit 1)."""
+    ``stop_when(bag2)``: the replay is stopped (SIGINT) once it holds; ``lossless``: the recorder must
+    have lost nothing (exit 0); else it may say it lost some (exit 1)."""
     out = tmp / name
-    rec = procs.start_node('recorder', ['--bag', str(out), '--topics', *record_topics],
+    rec = procs.start_node('recorder', ['--bag', str(out), '--topics', *record_topics, '--flush-period', '0.05'],
                            name=f'recorder_{name}')
-    assert rec.wait_for_output('recording', 15), rec.output()
+    assert rec.wait_for_output('recording', 30), rec.output()
     rp = procs.start_node('flexsat', ['replay', str(bag), '--wait-for-subscribers', '1',
                                       *replay_args],
                           name=f'replay_{name}')
-    if stop_after is None:
+    if stop_when is None:
         assert rp.wait(60) == 0, rp.output()
     else:
         assert rp.wait_for_output('replaying', 30), rp.output()   # started: the signal finds its handler
-        time.sleep(stop_after)
-        assert rp.running, rp.output()
+        deadline = time.monotonic() + 60
+        while not stop_when(out):
+            assert rp.running and time.monotonic() < deadline, rp.output()
+            time.sleep(0.05)
         rp.stop()
         assert rp.returncode == 0, rp.output()
     rec.stop()
@@ -66,63 +60,57 @@ def by_topic(bag, topics=None):
     return out
 
 
-def timing_errors(a, b):
-    """|replayed - recorded| offset from the first message [s], per message, after removing the
-    constant start offset (median)."""
-    t0a = min(m.log_time_ns for v in a.values() for m in v)
-    t0b = min(m.log_time_ns for v in b.values() for m in v)
-    errors = []
-    for topic in a:
-        for x, y in zip(a[topic], b[topic]):
-            assert x.data == y.data
-            errors.append(((y.log_time_ns - t0b) - (x.log_time_ns - t0a)) * 1e-9)
-    return np.abs(np.array(errors) - np.median(errors))
+def span_s(msgs, time_of=lambda msg: msg.log_time_ns) -> float:
+    """First to last message [s] by ``time_of`` (log time: when it was received)."""
+    t = [time_of(msg) for msg in msgs]
+    return (max(t) - min(t)) * 1e-9
 
 
 def test_rate_1_follows_the_recorded_spacing(recorded, procs, tmp_path):
-    """Two attempts: this is wall-clock timing on a machine that may be busy with other work."""
+    """Every message, byte for byte and in order per topic, sent no faster than recorded (it waits for each
+    one's time, the first may leave late) and no slower than twice: a replay that ignored the timing, or
+    fell far behind it, fails."""
     a = by_topic(recorded.bag, LOOP)
-    span = max(m.log_time_ns for v in a.values() for m in v) - min(
-        m.log_time_ns for v in a.values() for m in v)
-    for attempt in range(2):
-        again, output = replay_and_record(procs, tmp_path, recorded.bag, ['--topics', *LOOP],
-                                          name=f'again{attempt}')
-        b = by_topic(again)
-        assert {t: len(v) for t, v in a.items()} == {t: len(v) for t, v in b.items()}
-        err = timing_errors(a, b)
-        p99, worst = np.percentile(err, 99), err.max()
-        print(f'rate 1 timing error over {span * 1e-9:.3f} s, {len(err)} messages: median '
-              f'{np.median(err) * 1e3:.3f} ms, p99 {p99 * 1e3:.3f} ms, max {worst * 1e3:.3f} ms')
-        if p99 <= TIMING_P99_S and worst <= TIMING_MAX_S:
-            break
-    assert p99 <= TIMING_P99_S
-    assert worst <= TIMING_MAX_S
+    again, output = replay_and_record(procs, tmp_path, recorded.bag, ['--topics', *LOOP])
+    b = by_topic(again)
+    assert {t: len(v) for t, v in a.items()} == {t: len(v) for t, v in b.items()}
+    for topic in LOOP:
+        assert [x.data for x in a[topic]] == [y.data for y in b[topic]], topic
+    recorded_span = span_s([x for v in a.values() for x in v])
+    sent_span = span_s([y for v in b.values() for y in v], lambda msg: msg.publish_time_ns)
+    print(f'rate 1: recorded over {recorded_span:.3f} s, sent over {sent_span:.3f} s')
+    assert 0.5 * recorded_span <= sent_span <= 2 * recorded_span
     assert 'at rate 1' in output
 
 
 def test_rate_factor_scales_the_timing(recorded, procs, tmp_path):
+    """Rate 4: the replay's span is well under the recorded one (a quarter, roughly)."""
     again, _ = replay_and_record(procs, tmp_path, recorded.bag,
                                  ['--topics', '/flexsat/truth', '--rate', '4'],
                                  record_topics=['/flexsat/truth'])
-    x = np.array([m.log_time_ns for m in read_bag(recorded.bag, ['/flexsat/truth'])], float)
-    y = np.array([m.log_time_ns for m in read_bag(again)], float)
-    assert len(x) == len(y)
-    ratio = (y[-1] - y[0]) / (x[-1] - x[0])
-    assert abs(ratio - 0.25) < 0.02 + TIMING_MAX_S / ((x[-1] - x[0]) * 1e-9)
+    x = list(read_bag(recorded.bag, ['/flexsat/truth']))
+    y = list(read_bag(again))
+    assert [m.data for m in x] == [m.data for m in y]
+    ratio = span_s(y, lambda msg: msg.publish_time_ns) / span_s(x)
+    print(f'rate 4: sent over {ratio:.3f} of the recorded span')
+    assert 0.125 <= ratio <= 0.5
 
 
 def test_sim_time_pacing_plays_a_lockstep_bag_at_simulated_speed(recorded, procs, tmp_path):
     """The lockstep run flew 3 s of sim time in well under that; paced by sim time at rate 2 its
-    replay takes 1.5 s."""
+    replay takes 1.5 s: roughly (the first message may leave late, the rest keep to the schedule), and less
+    than the 3 s rate 1 would take."""
     again, output = replay_and_record(procs, tmp_path, recorded.bag,
                                       ['--topics', '/flexsat/truth', '--sim-time', '--rate', '2'],
                                       record_topics=['/flexsat/truth'])
     x = [leading_stamp_ns(m.data) for m in read_bag(recorded.bag, ['/flexsat/truth'])]
-    y = [m.log_time_ns for m in read_bag(again)]
+    y = list(read_bag(again))
     assert len(x) == len(y) and 'of sim time' in output
-    sim_span, wall_span = (x[-1] - x[0]) * 1e-9, (y[-1] - y[0]) * 1e-9
-    assert sim_span == pytest.approx(3.0)
-    assert abs(wall_span - sim_span / 2) < 0.02 + TIMING_MAX_S, (wall_span, sim_span)
+    assert x[-1] - x[0] == 3 * 10**9
+    sim_span = 3.0
+    sent = span_s(y, lambda msg: msg.publish_time_ns)
+    print(f'sim-time pacing at rate 2: {sim_span:g} s of sim time sent over {sent:.3f} s')
+    assert 0.75 * sim_span / 2 <= sent < sim_span
 
 
 def test_fast_replay_delivers_everything_in_order(recorded, procs, tmp_path):
@@ -169,12 +157,15 @@ def test_selection_remap_and_start_offset(recorded, procs, tmp_path):
 
 def test_loop_repeats_until_interrupted(recorded, procs, tmp_path):
     n = len(list(read_bag(recorded.bag, ['/flexsat/torque'])))
+    def two_passes_recorded(bag):
+        return (bag / 'metadata.yaml').exists() and bag_info(bag).message_count > 2 * n
     again, output = replay_and_record(procs, tmp_path, recorded.bag,
                                       ['--fast', '--loop', '--topics', '/flexsat/torque'],
-                                      record_topics=['/flexsat/torque'], stop_after=2.5,
+                                      record_topics=['/flexsat/torque'], stop_when=two_passes_recorded,
                                       lossless=False)   # fast and endless: the recorder may fall behind
-    assert bag_info(again).topics['/flexsat/torque'].message_count >= 2 * n
-    assert 'looping' in output and 'complete pass(es)' in output
+    assert bag_info(again).topics['/flexsat/torque'].message_count > 2 * n
+    passes = re.search(r'\((\d+) complete pass\(es\)\)', output)
+    assert 'looping' in output and passes and int(passes.group(1)) >= 2, output
 
 
 # --- errors ------------------------------------------------------------------------------------

@@ -40,6 +40,8 @@ def test_report_from_sample_bag_equals_sim(tmp_path):
     assert rep['case'] == 'A1'
     for key in ('max_abs_torque', 'max_abs_tip_deflection', 'max_abs_pitch_error', 'final_pitch',
                 'ky_hat_final'):
+        # Recorded on another machine: its BLAS's round-off, amplified by the loop (~4e5 at 20 s, see
+        # tolerance.loop_cond), not bit-identity. Every key is a peak or a value far from zero (its own scale).
         assert rep[key] == pytest.approx(sim[key], rel=1e-9), key
     assert (tmp_path / 'a1.png').stat().st_size > 10_000
 

@@ -7,19 +7,17 @@ import subprocess
 import sys
 import time
 
-import pytest
-from geometry_msgs.msg import WrenchStamped
-from rclpy.serialization import deserialize_message
 from std_msgs.msg import Header
 
 from flexsat_ros import bag, params
 from flexsat_ros import interface as m
-from flexsat_ros.model.config import period_ns
 from flexsat_ros.nodes.qos import LATCHED_QOS
 from flexsat_ros.tools.processes import ManagedProcess
 from flexsat_ros.tools.sil import Progress
 from nominal import num_samples
+from recorded import processes_naming, recorded  # noqa: F401  (fixture)
 from rosclient import ros  # noqa: F401  (fixture)
+from tolerance import assert_close, metric_scale
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLI = [sys.executable, '-m', 'flexsat_ros.tools.cli']
@@ -30,32 +28,23 @@ def run_cli(*args, timeout=180):
                           stdin=subprocess.DEVNULL)
 
 
-def processes_naming(text):
-    """Pids whose command line contains ``text`` (each run's nodes name its own params file)."""
-    out = subprocess.run(['pgrep', '-f', text], capture_output=True, text=True)
-    return [int(p) for p in out.stdout.split()]
-
-
-@pytest.fixture(scope='module')
-def lockstep_run(tmp_path_factory):
-    bag_dir = str(tmp_path_factory.mktemp('sil') / 'a1')
-    run = run_cli('sil', '--params-file', 'config/A1.yaml', '-p', 'duration:=3.0', '--bag', bag_dir,
-                  '--json')
-    assert run.returncode == 0, run.stderr[-3000:]
-    result = json.loads(run.stdout.strip().splitlines()[-1])
-    assert processes_naming(result['logs']) == [], 'flexsat sil left node processes running'
-    return result, bag_dir
-
-
-def test_sil_summary_equals_offline_sim(lockstep_run):
-    sil, _ = lockstep_run
+def test_sil_summary_equals_offline_sim(recorded):
+    """The suite's recorded run (tests/recorded.py) is `flexsat sil`: its summary, computed from the bag,
+    equals `flexsat sim`'s, and it left no node process running."""
+    sil = recorded.sil
+    assert recorded.leftover == (), 'flexsat sil left node processes running'
     sim = run_cli('sim', '--params-file', 'config/A1.yaml', '-p', 'duration:=3.0', '--json')
     assert sim.returncode == 0, sim.stderr
     sim = json.loads(sim.stdout)
     for key in ('max_abs_torque', 'max_abs_tip_deflection', 'max_abs_tracking_error',
                 'max_abs_pitch_error', 'final_pitch', 'final_tip_deflection', 'ky_hat_final'):
-        assert sil[key] == pytest.approx(sim[key], rel=1e-9, abs=1e-15), key
-    assert sil['U_hat_final'] == pytest.approx(sim['U_hat_final'], rel=1e-9, abs=1e-15)
+        # The nodes make simulate()'s calls on float64 messages: the same numbers, but for the tip (a dot
+        # product in the plant node, a matrix product in simulate: a few ulps of the tip's peak).
+        if 'tip' in key:
+            assert_close(sil[key], sim[key], ulps=16, scale=metric_scale(sim, key), err_msg=key)
+        else:
+            assert sil[key] == sim[key], key
+    assert sil['U_hat_final'] == sim['U_hat_final']
     assert sil['cycles'] == 300 and sil['timeouts'] == 0 and sil['real_time_factor'] > 0
 
 
@@ -77,31 +66,6 @@ def test_sil_sees_the_plant_start_on_the_run_topic(ros, ros_domain_id):
         assert late.started(20.0) and late.run_id == '5e1f'
     finally:
         late.close()
-
-
-def test_sil_bag_holds_every_published_message(lockstep_run):
-    sil, bag_dir = lockstep_run
-    assert sil['bag'] == bag_dir
-    values = params.resolve('config/A1.yaml', ['duration:=3.0'])
-    K, T = num_samples(values), period_ns(values['rate_hz'])
-    info = bag.bag_info(bag_dir)
-    counts = {name: t.message_count for name, t in info.topics.items()}
-    resends = sil['resends']
-    assert counts['/flexsat/measurement'] == K + resends
-    # One torque per sample, and the same torque again for each resent sample the controller had
-    # already answered (its answer was still on the way): byte-identical repeats.
-    torques = [msg.data for msg in bag.read_bag(bag_dir, topics=['/flexsat/torque'])]
-    stamps = sorted({m.to_ns(deserialize_message(d, WrenchStamped).header.stamp) for d in torques})
-    assert stamps == [k * T for k in range(K)] and len(set(torques)) == K
-    assert K <= counts['/flexsat/torque'] == len(torques) <= K + resends
-    assert counts['/flexsat/controller_state'] == K
-    assert counts['/flexsat/truth'] == K + 1
-    assert counts['/clock'] == K + 1 + resends
-    # The reference publishes one sample ahead, t_0 .. t_(K+1), and sends its (at most two) pending
-    # samples again on each resent tick.
-    assert K + 2 <= counts['/flexsat/reference'] <= K + 2 + 2 * resends
-    assert counts['/diagnostics'] >= 1 and counts['/rosout'] >= 1
-    assert info.complete
 
 
 def test_sil_refuses_an_existing_bag_directory(tmp_path):

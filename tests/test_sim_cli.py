@@ -15,6 +15,7 @@ from flexsat_ros.model import ValidityError
 from flexsat_ros.model.config import period_ns
 from flexsat_ros.model.loop import simulate
 from nominal import num_samples
+from tolerance import assert_close
 
 REPO = Path(__file__).resolve().parents[1]
 JSON_KEYS = ('max_abs_torque', 'max_abs_tip_deflection', 'max_abs_deflection_at_Lb', 'max_abs_tracking_error',
@@ -45,7 +46,8 @@ def test_a1_matches_the_paper(a1):
     assert abs(m['final_tip_deflection']) < 0.01
     # the paper's "tracking error" 1.25e-4 deg reads as psi - v2 with lam = 100 (model.md)
     assert m['max_abs_pitch_error_deg'] == pytest.approx(1.25e-4, rel=0.05)
-    assert m['samples'] == 20000 and r.t[-1] == pytest.approx(200.0)
+    assert m['samples'] == 20000
+    assert_close(r.t[-1], 200.0, ulps=2)          # 20000 x 0.01: one rounding of a product
     # estimates settle to constants (ky_hat barely moves from -1e5: e stays tiny); U_hat moves by under
     # 10 % of its peak over the last 50 s (seen: 2 % and 4 %; its torque share U_hat . v is ~0.03 N m)
     assert m['ky_hat_final'] == pytest.approx(-1e5, rel=1e-8)
@@ -121,7 +123,7 @@ def test_cli_json_and_plot(tmp_path):
     # the same numbers as the library gives
     _, m = run_a1(duration=20.0)
     for key in JSON_KEYS:
-        assert out[key] == pytest.approx(m[key], rel=1e-12), key
+        assert out[key] == m[key], key        # the same code on this machine; JSON round-trips a float
     data = png.read_bytes()
     assert data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) > 10_000
 

@@ -17,6 +17,7 @@ from flexsat_ros.model.spacecraft import (Spacecraft, SpacecraftParams, _phi, mo
                                           orbit_rate, tip_shape)
 
 from nominal import NOMINAL, mass_matrix_direct  # noqa: E402
+from tolerance import EPS, LEGGAUSS_TOL, assert_close, skeel_cond  # noqa: E402
 
 
 # --- the admissible functions, written again from eq. (46) ------------------------------------------------
@@ -42,11 +43,12 @@ def test_admissible_functions_clamped_free():
     x = np.array([0.0, h, 2 * h, Lb - 2 * h, Lb - h, Lb])
     ph, dd = _phi(i, x, Lb)
     for k, ii in enumerate(i):
-        np.testing.assert_allclose(ph[k], phi(ii, x, Lb), rtol=1e-13, atol=1e-12)
-        np.testing.assert_allclose(dd[k], ddphi(ii, x, Lb), rtol=1e-13, atol=1e-12)
+        # the same formula in another order of operations: round-off at the row's largest |value|
+        assert_close(ph[k], phi(ii, x, Lb), ulps=16)
+        assert_close(dd[k], ddphi(ii, x, Lb), ulps=16)
     assert np.all(ph[:, 0] == 0.0)
     assert np.all(np.abs((ph[:, 1] - ph[:, 0]) / h) < 1e-2 * (i * math.pi / Lb) ** 2)   # phi'(0) ~ O(h)
-    assert np.all(np.abs(dd[:, -1]) < 1e-12 * (i * math.pi / Lb) ** 2)
+    assert_close(dd[:, -1], 0.0 * i, ulps=4, scale=(i * math.pi / Lb) ** 2)   # k^2 (cos(i pi) + s_i): two terms k^2
     third = (dd[:, -1] - dd[:, -2]) / h
     assert np.all(np.abs(third) < 1e-2 * (i * math.pi / Lb) ** 4)
 
@@ -56,7 +58,7 @@ def test_modal_matrices_symmetric_positive_definite(N):
     Mpp, m, Kpp, Cpp = modal_integrals(NOMINAL.with_(num_modes=N))
     for A in (Mpp, Kpp):
         assert A.shape == (N, N)
-        np.testing.assert_allclose(A, A.T, rtol=0, atol=1e-14 * np.abs(A).max())
+        np.testing.assert_array_equal(A, A.T)     # modal_integrals symmetrizes: (a + b) / 2 is exact
         L = np.linalg.cholesky(A)           # raises LinAlgError unless positive definite
         assert np.all(np.diag(L) > 0)
     assert m.shape == (N,)
@@ -70,7 +72,10 @@ def test_quadrature_converged(N):
     default = modal_integrals(sp)
     doubled = modal_integrals(sp, nodes=2 * (4 * N + 48))
     for a, b in zip(default, doubled):
-        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * np.abs(b).max())
+        # Round-off of n- and 2n-term sums (n = 4N + 48) and the rules' own accuracy, at each entry's
+        # sum |terms|: |b_a| for m (phi_a has one sign), sqrt(b_aa b_bb) for a matrix (Cauchy-Schwarz).
+        scale = np.abs(b) if b.ndim == 1 else np.sqrt(np.outer(np.diag(b), np.diag(b)))
+        assert_close(a, b, ulps=1.5 * (4 * N + 48), method_tol=LEGGAUSS_TOL, scale=scale)
 
 
 @pytest.mark.parametrize('N', [1, 5, 20])
@@ -83,8 +88,10 @@ def test_stiffness_closed_form(N):
     k2 = (i * math.pi / sp.Lb) ** 2
     s = (-1.0) ** (i + 1)
     K = 2 * sp.EI * np.outer(k2, k2) * sp.Lb * (0.5 * np.eye(N) + np.outer(s, s))
-    np.testing.assert_allclose(Kpp, K, rtol=1e-11, atol=1e-12 * np.abs(K).max())
-    np.testing.assert_allclose(Cpp, sp.CI / sp.EI * Kpp, rtol=1e-15)
+    # an (4N + 48)-node sum (worst case n/2 ulps of sqrt(K_aa K_bb)) and the rule; a few roundings in K
+    assert_close(Kpp, K, ulps=(4 * N + 48) / 2 + 8, method_tol=LEGGAUSS_TOL,
+                 scale=np.sqrt(np.outer(np.diag(K), np.diag(K))))
+    np.testing.assert_array_equal(Cpp, sp.CI / sp.EI * Kpp)     # the same product: exact
 
 
 def test_mass_integrals_adaptive_quadrature():
@@ -94,11 +101,13 @@ def test_mass_integrals_adaptive_quadrature():
     for a in range(1, 6):
         ref = 2 * sp.rho * scipy.integrate.quad(lambda x: (x + sp.r) * phi(a, x, sp.Lb), 0, sp.Lb,
                                                 epsabs=0, epsrel=1e-13, limit=200)[0]
-        assert m[a - 1] == pytest.approx(ref, rel=1e-11)
+        # quad's epsrel and our rule's accuracy, at |m_a| (phi_a has one sign, so that is sum |terms|)
+        assert_close(m[a - 1], ref, method_tol=1e-13 + LEGGAUSS_TOL, scale=abs(ref))
         for b in range(1, 6):
             ref = 2 * sp.rho * scipy.integrate.quad(lambda x: phi(a, x, sp.Lb) * phi(b, x, sp.Lb), 0,
                                                     sp.Lb, epsabs=0, epsrel=1e-13, limit=200)[0]
-            assert Mpp[a - 1, b - 1] == pytest.approx(ref, rel=1e-11)
+            assert_close(Mpp[a - 1, b - 1], ref, method_tol=1e-13 + LEGGAUSS_TOL,
+                         scale=math.sqrt(Mpp[a - 1, a - 1] * Mpp[b - 1, b - 1]))     # Cauchy-Schwarz
 
 
 def test_clamped_modes_converge_to_euler_bernoulli_cantilever():
@@ -124,15 +133,17 @@ def test_clamped_modes_converge_to_euler_bernoulli_cantilever():
 def test_tip_shape_formula():
     i = np.arange(1, 31, dtype=float)
     formula = 1.0 - (-1.0) ** i + 0.5 * (-1.0) ** (i + 1) * (i * math.pi) ** 2
-    np.testing.assert_allclose(tip_shape(30), formula, rtol=1e-15)
-    np.testing.assert_allclose(tip_shape(30), phi(i, 30.0, 30.0), rtol=1e-13)
-    assert tip_shape(3)[0] == pytest.approx(2 + math.pi ** 2 / 2)
+    np.testing.assert_array_equal(tip_shape(30), formula)       # the same expression: exact
+    # phi at x = Lb: a = i pi x / Lb rounds 3 times, a^2 doubles it; no entry is near zero
+    assert_close(tip_shape(30), phi(i, 30.0, 30.0), ulps=8, scale='each')
+    assert_close(tip_shape(3)[0], 2 + math.pi ** 2 / 2, ulps=4)
     sc = Spacecraft(NOMINAL)
     x = np.zeros(12)
     x[1:6] = [0.1, -0.2, 0.03, 0.0, 0.01]
     x[7:12] = [1.0, 0, 0, 0, 0]
-    assert sc.tip_deflection(x) == pytest.approx(sum(phi(k + 1, 30.0, 30.0) * x[1 + k] for k in range(5)))
-    assert sc.tip_rate(x) == pytest.approx(phi(1, 30.0, 30.0))
+    assert_close(sc.tip_deflection(x), sum(phi(k + 1, 30.0, 30.0) * x[1 + k] for k in range(5)), ulps=16,
+                 scale=sum(abs(phi(k + 1, 30.0, 30.0) * x[1 + k]) for k in range(5)))   # a 5-term dot
+    assert_close(sc.tip_rate(x), phi(1, 30.0, 30.0), ulps=8)
 
 
 @pytest.mark.parametrize('N', [1, 5, 20])
@@ -142,10 +153,16 @@ def test_mass_matrix_rank_one_equals_direct(N):
     for _ in range(3):
         p = rng.normal(size=N) * 0.1
         M = sc.mass_matrix(p)
-        np.testing.assert_allclose(M, mass_matrix_direct(sc, p), rtol=1e-13)
+        direct = mass_matrix_direct(sc, p)
+        # Only M_00 = (J + 2 J1) + p'Mpp p is computed (the direct sum adds N^2 terms one by one: worst case
+        # N^2 / 2 ulps of their sum |terms|); every other entry is a copy, exact.
+        assert np.array_equal(M.ravel()[1:], direct.ravel()[1:])
+        assert_close(M[0, 0], direct[0, 0], ulps=N * N + 2 * N + 2,
+                     scale=M[0, 0] + np.abs(p) @ np.abs(sc.Mpp) @ np.abs(p))
         D = M - sc.mass_matrix(np.zeros(N))
-        assert np.count_nonzero(np.abs(D) > 1e-15) == 1
-        assert D[0, 0] == pytest.approx(p @ sc.Mpp @ p, rel=1e-13)
+        assert np.count_nonzero(D) == 1                  # M(p) - M(0): only D_00, the rest exactly 0
+        # (M0_00 + s) - M0_00 is exact (Sterbenz), so D_00 is s to the rounding of M_00 alone
+        assert_close(D[0, 0], p @ sc.Mpp @ p, ulps=1, scale=M[0, 0])
         np.linalg.cholesky(M)
 
 
@@ -154,8 +171,12 @@ def test_HB_nominal():
     sc = Spacecraft(NOMINAL)
     schur = NOMINAL.J + 2 * NOMINAL.J1 - sc.m_psip @ np.linalg.solve(sc.Mpp, sc.m_psip)
     A, B, H = sc.linear_model(100.0)
-    assert H @ B == pytest.approx(1.0 / schur, rel=1e-10)
-    assert sc.M0_inv[0, 0] == pytest.approx(1.0 / schur, rel=1e-10)
+    # inv(M(0))_00 against the Schur complement: w0 = 1 / (z'M(0)z) with z = w / w0, whose condition under
+    # relative changes of M(0)'s entries is |w|'|M(0)||w| / w0 (211 for N = 5); times round-off
+    w = sc.w
+    cond = np.abs(w) @ np.abs(sc.M0) @ np.abs(w) / w[0]
+    assert_close(H @ B, 1.0 / schur, ulps=16, cond=cond)
+    assert_close(sc.M0_inv[0, 0], 1.0 / schur, ulps=16, cond=cond)
     assert 1.0 / (H @ B) == pytest.approx(1005.0, rel=1e-3)
 
 
@@ -245,6 +266,20 @@ def random_state(N, rng, scale=1.0):
     return x
 
 
+# The Lagrangian's M and F are differences of momenta (M's columns pi(q, q_dot + e_j) - pi(q, q_dot), F's
+# d pi / dq along q_dot over 2 eps = 1 s), each a 160-node quadrature: their round-off is at the momenta's
+# size (worst-case summation, 80 ulps each) and the rules' accuracy LEGGAUSS_TOL.
+LAG_ULPS = 160
+
+
+def momentum_scales(lag, x):
+    """(scale of M, scale of F): the largest |momentum| each is a difference of (per unit q_dot, per s)."""
+    n = lag.sp.num_modes + 1
+    q, qd = x[:n], x[n:]
+    return (max(np.abs(lag.momentum(q, qd + e)).max() for e in np.eye(n)),
+            max(np.abs(lag.momentum(q + h * qd, qd)).max() for h in (-0.5, 0.5)))
+
+
 @pytest.mark.parametrize('N,Omega', [(1, 0.05), (3, 0.05), (5, 0.05), (5, None), (5, 0.0)])
 def test_equations_of_motion_match_lagrangian(N, Omega):
     sp = NOMINAL.with_(num_modes=N) if Omega is None else NOMINAL.with_(num_modes=N, Omega=Omega)
@@ -255,11 +290,15 @@ def test_equations_of_motion_match_lagrangian(N, Omega):
         u = rng.normal() * 20
         M, F = lag.equations(x, u)
         p = x[1:N + 1]
-        np.testing.assert_allclose(sc.mass_matrix(p), M, rtol=1e-10, atol=1e-10 * np.abs(M).max())
-        np.testing.assert_allclose(sc.forces(x, u), F, rtol=1e-9, atol=1e-10 * np.abs(F).max())
+        s_M, s_F = momentum_scales(lag, x)
+        assert_close(sc.mass_matrix(p), M, ulps=LAG_ULPS, method_tol=LEGGAUSS_TOL, scale=s_M)
+        assert_close(sc.forces(x, u), F, ulps=LAG_ULPS, method_tol=LEGGAUSS_TOL, scale=max(s_F, np.abs(F).max()))
         qdd = np.linalg.solve(M, F)
-        np.testing.assert_allclose(sc.rhs(x, u), np.concatenate([x[N + 1:], qdd]), rtol=1e-8,
-                                   atol=1e-10 * np.abs(qdd).max())
+        rhs = sc.rhs(x, u)
+        np.testing.assert_array_equal(rhs[:N + 1], x[N + 1:])
+        # first-order perturbation: the solve turns relative errors of M and F (the Lagrangian's accuracy,
+        # LAG_ULPS and LEGGAUSS_TOL) into Skeel's condition times as much in q_ddot, at its largest entry
+        assert_close(rhs[N + 1:], qdd, ulps=LAG_ULPS + LEGGAUSS_TOL / EPS, cond=skeel_cond(M, qdd))
 
 
 @pytest.mark.parametrize('N', [1, 5])
@@ -273,7 +312,10 @@ def test_gravity_gradient_terms_at_nominal_orbit(N):
         d_code = Spacecraft(sp).forces(x, 0.0) - Spacecraft(sp0).forces(x, 0.0)
         d_lag = Lagrangian(sp).equations(x, 0.0)[1] - Lagrangian(sp0).equations(x, 0.0)[1]
         assert np.abs(d_lag).max() > 1e-5
-        np.testing.assert_allclose(d_code, d_lag, rtol=1e-6, atol=1e-8 * np.abs(d_lag).max())
+        # d_lag's round-off is that of the two F, at their momenta's scale, not d's (~1e-3 of F)
+        s_F = max(max(momentum_scales(lg, x)[1], np.abs(lg.equations(x, 0.0)[1]).max())
+                  for lg in (Lagrangian(sp), Lagrangian(sp0)))
+        assert_close(d_code, d_lag, ulps=2 * LAG_ULPS, method_tol=2 * LEGGAUSS_TOL, scale=s_F)
 
 
 @pytest.mark.parametrize('N,Omega', [(1, 0.05), (5, 0.05), (5, None), (5, 0.0)])
@@ -282,15 +324,21 @@ def test_energy_is_the_jacobi_integral(N, Omega):
     sp = NOMINAL.with_(num_modes=N) if Omega is None else NOMINAL.with_(num_modes=N, Omega=Omega)
     sc, lag = Spacecraft(sp), Lagrangian(sp)
     rng = np.random.default_rng(3)
-    diffs = [sc.energy(x) - lag.jacobi(x) for x in (random_state(N, rng) for _ in range(5))]
-    scale = max(abs(sc.energy(random_state(N, rng))), 1.0)
-    np.testing.assert_allclose(diffs, diffs[0], rtol=0, atol=1e-9 * scale)
+    states = [random_state(N, rng) for _ in range(5)]
+    diffs = [sc.energy(x) - lag.jacobi(x) for x in states]
+    n = N + 1
+    # the size of the integral's terms: sum |terms| of the kinetic and strain forms, frame and gravity ~ Om^2 M_00
+    scale = max(0.5 * np.abs(x[n:]) @ np.abs(sc.mass_matrix(x[1:n])) @ np.abs(x[n:])
+                + 0.5 * np.abs(x[1:n]) @ np.abs(sc.Kpp) @ np.abs(x[1:n]) + sp.Omega ** 2 * sc.mass_matrix(x[1:n])[0, 0]
+                for x in states)
+    assert_close(diffs, np.full(5, diffs[0]), ulps=LAG_ULPS, method_tol=LEGGAUSS_TOL, scale=scale)
     if Omega == 0.0:
-        assert abs(diffs[0]) < 1e-9 * scale          # no constant: kinetic + strain energy
+        assert_close(diffs[0], 0.0, ulps=LAG_ULPS, method_tol=LEGGAUSS_TOL, scale=scale)   # no constant
         x = random_state(N, rng)
-        n = N + 1
         ke = 0.5 * x[n:] @ sc.mass_matrix(x[1:n]) @ x[n:] + 0.5 * x[1:n] @ sc.Kpp @ x[1:n]
-        assert sc.energy(x) == pytest.approx(ke, rel=1e-12)
+        assert_close(sc.energy(x), ke, ulps=8,
+                     scale=0.5 * np.abs(x[n:]) @ np.abs(sc.mass_matrix(x[1:n])) @ np.abs(x[n:])
+                     + 0.5 * np.abs(x[1:n]) @ np.abs(sc.Kpp) @ np.abs(x[1:n]))
 
 
 @pytest.mark.parametrize('Omega', [0.0, None, 0.05])
@@ -307,7 +355,7 @@ def test_rhs_odd_without_orbit_rate():
     sc = Spacecraft(NOMINAL.with_(Omega=0.0))
     for _ in range(5):
         x, u = random_state(5, rng), rng.normal() * 10
-        np.testing.assert_allclose(sc.rhs(-x, -u), -sc.rhs(x, u), rtol=1e-13, atol=1e-15)
+        assert_close(sc.rhs(-x, -u), -sc.rhs(x, u), ulps=2)    # rounding is sign-symmetric: exact in practice
     sc = Spacecraft(NOMINAL.with_(Omega=0.05))
     x, u = random_state(5, rng), 1.0
     assert np.abs(sc.rhs(-x, -u) + sc.rhs(x, u)).max() > 1e-6
@@ -321,9 +369,14 @@ def test_linear_model_is_the_jacobian_at_rest(N):
     n = 2 * N + 2
     h = 1e-7
     J = np.column_stack([(sc.rhs(h * e, 0.0) - sc.rhs(-h * e, 0.0)) / (2 * h) for e in np.eye(n)])
-    np.testing.assert_allclose(J, A, rtol=1e-6, atol=1e-9 * np.abs(A).max())
-    np.testing.assert_allclose((sc.rhs(np.zeros(n), 1.0) - sc.rhs(np.zeros(n), -1.0)) / 2, B,
-                               rtol=1e-12, atol=1e-18)
+    # Each rhs solves M(0) q_ddot = F (Cholesky), A and B come from inv(M(0)): round-off times Skeel's
+    # condition of that solve, at each column's largest acceleration. Along p_j the difference also holds the
+    # cubic remainder (p'Mpp p) w (w'F) / h <= h^2 Mpp_jj max|w| of the column. The first N + 1 rows are exact.
+    acc = A[N + 1:]
+    remainder = h * h * np.r_[0.0, np.diag(sc.Mpp), np.zeros(N + 1)] * np.abs(sc.w).max()
+    assert_close(J, A, ulps=16, cond=skeel_cond(sc.M0, acc), method_tol=remainder, scale=np.abs(acc).max(axis=0))
+    assert_close((sc.rhs(np.zeros(n), 1.0) - sc.rhs(np.zeros(n), -1.0)) / 2, B, ulps=16,
+                 cond=skeel_cond(sc.M0, sc.w))
     expected_H = np.zeros(n)
     expected_H[0], expected_H[N + 1] = 7.0, 1.0
     np.testing.assert_array_equal(H, expected_H)

@@ -26,6 +26,7 @@ from flexsat_ros.model.config import plant_config, spacecraft_params
 from flexsat_ros.model.spacecraft import Spacecraft, SpacecraftParams, deflection_shape, shape_at_Lb, tip_shape
 
 from nominal import NOMINAL  # noqa: E402
+from tolerance import assert_close  # noqa: E402
 CANTILEVER_BETA_L = (1.8751, 4.6941, 7.8548)
 
 
@@ -157,9 +158,10 @@ def test_finite_elements_converge_to_the_cantilever():
 
 def test_rigid_inertias_as_the_paper_gives_them():
     """J1 = 500 is not the beam's own rigid inertia (1986 kg m^2); J = 3972 happens to be twice it."""
-    assert beam_rigid_inertia(NOMINAL) == pytest.approx(1986.0, rel=1e-12)
-    assert NOMINAL.J == pytest.approx(2 * beam_rigid_inertia(NOMINAL), rel=1e-12)
-    assert equivalent_hub_inertia(NOMINAL) == pytest.approx(2 * NOMINAL.J1, rel=1e-12)
+    # rho (31^3 - 1^3) / 3 = 0.2 x 9930: a few roundings; J_h = (J + 2 J1) - 2 x 1986 at the scale of J + 2 J1
+    assert_close(beam_rigid_inertia(NOMINAL), 1986.0, ulps=4)
+    assert_close(NOMINAL.J, 2 * beam_rigid_inertia(NOMINAL), ulps=4)
+    assert_close(equivalent_hub_inertia(NOMINAL), 2 * NOMINAL.J1, ulps=4, scale=NOMINAL.J + 2 * NOMINAL.J1)
     sc = Spacecraft(NOMINAL)
     assert sc.M0[0, 0] == NOMINAL.J + 2 * NOMINAL.J1     # eq. (2) uses the given values, nothing derived
 
@@ -185,13 +187,13 @@ def test_assumed_modes_converge_to_the_exact_hub_beam_frequencies(J1):
 
 def test_deflection_shapes():
     """deflection_shape is phi_i(x): zero at the clamp, tip_shape at x = Lb, shape_at_Lb at x = Lb - r."""
-    np.testing.assert_allclose(deflection_shape(12, NOMINAL.Lb, NOMINAL.Lb), tip_shape(12), rtol=1e-12)
+    # phi_i(Lb) two ways: a = (i pi / Lb) Lb rounds 3 times, a^2 doubles that; no entry is near zero
+    assert_close(deflection_shape(12, NOMINAL.Lb, NOMINAL.Lb), tip_shape(12), ulps=8, scale='each')
     np.testing.assert_array_equal(deflection_shape(12, 0.0, NOMINAL.Lb), np.zeros(12))
     sp = NOMINAL.with_(num_modes=3, r=2.5)
     x = sp.Lb - sp.r
     a = np.arange(1, 4) * math.pi * x / sp.Lb
-    np.testing.assert_allclose(shape_at_Lb(sp), 1 - np.cos(a) + 0.5 * (-1.0) ** np.arange(2, 5) * a ** 2,
-                               rtol=1e-12)
+    assert_close(shape_at_Lb(sp), 1 - np.cos(a) + 0.5 * (-1.0) ** np.arange(2, 5) * a ** 2, ulps=8, scale='each')
 
 
 @pytest.fixture(scope='module')
