@@ -11,7 +11,7 @@ processes worth ``--load`` cores (one spinning flat out per whole core, one spin
     python bench/suite.py --runs idle --keep    # one idle run, clone kept (its path is printed)
     python bench/suite.py --runs load --load 1.0
 
-Prints each run's result line and slowest tests, updates bench/results.md (unless --no-write) and ends
+Prints each run's result line, failures and slowest tests (the whole output goes to bench/out/), updates bench/results.md (unless --no-write) and ends
 with one JSON line.
 """
 from __future__ import annotations
@@ -20,6 +20,7 @@ import argparse
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -44,6 +45,13 @@ while True:
 '''
 
 
+def terminal_signals() -> None:
+    """SIGINT, SIGTERM, SIGHUP at their defaults, as a terminal starts a command (this script may run in a
+    script's background, where SIGINT is ignored, and pass that on)."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_DFL)
+
+
 def burners(procs: ProcessSet, cores: float) -> None:
     """Processes spinning ``cores`` cores' worth: whole ones flat out, the rest as a duty cycle."""
     whole, part = int(cores), cores - int(cores)
@@ -61,18 +69,26 @@ def one_run(repo: Path, load: float, keep: bool) -> dict:
     with ProcessSet(log_dir=clone / '.bench_logs') as procs:
         if load:
             burners(procs, load)
-        ci = subprocess.run(['bash', '.ci/run'], cwd=clone, capture_output=True, text=True, stdin=subprocess.DEVNULL)
+        ci = subprocess.run(['bash', '.ci/run'], cwd=clone, capture_output=True, text=True, stdin=subprocess.DEVNULL,
+                            preexec_fn=terminal_signals)
     wall = time.monotonic() - t0
     b1, t1 = c.machine_busy_s()
     out = ci.stdout + ci.stderr
+    log = c.BENCH_DIR / 'out' / f'suite_{commit}_{"load" if load else "idle"}_{time.strftime("%H%M%S")}.log'
+    log.parent.mkdir(exist_ok=True)
+    log.write_text(out)
     summary = [ln for ln in out.splitlines() if re.search(r'\d+ (passed|failed)', ln) and ' in ' in ln]
     pytest_s = re.search(r' in ([\d.]+)s', summary[-1]) if summary else None
     block = out.split('slowest 15 durations', 1)[1].splitlines()[1:16] if 'slowest 15 durations' in out else []
     run = {'commit': commit, 'load_cores': load, 'rc': ci.returncode, 'total_s': round(wall, 1),
            'pytest_s': float(pytest_s.group(1)) if pytest_s else None, 'result': summary[-1].strip('= ') if summary
            else out.strip().splitlines()[-1:], 'slowest': [ln.strip() for ln in block if ln.strip()],
-           'machine_busy_cores': round((b1 - busy0[0]) / ((t1 - busy0[1]) / (os.cpu_count() or 1)), 2), 'clone': str(clone)}
-    if not keep:
+           'failed': [ln.split()[1] for ln in out.splitlines() if ln.startswith(('FAILED ', 'ERROR '))],
+           'machine_busy_cores': round((b1 - busy0[0]) / ((t1 - busy0[1]) / (os.cpu_count() or 1)), 2),
+           'log': str(log)}
+    if keep:
+        run['clone'] = str(clone)
+    else:
         shutil.rmtree(clone, ignore_errors=True)
     return run
 
@@ -92,8 +108,10 @@ def main(argv=None) -> int:
         r = one_run(Path(a.repo), a.load if kind == 'load' else 0.0, a.keep)
         runs.append(r)
         print(f"{kind} ({r['load_cores']:g} cores of burners, machine busy {r['machine_busy_cores']} cores): "
-              f"rc {r['rc']}, pytest {r['pytest_s']} s, {r['total_s']} s with the install; {r['result']}",
-              flush=True)
+              f"rc {r['rc']}, pytest {r['pytest_s']} s, {r['total_s']} s with the install; {r['result']} "
+              f"(output: {r['log']})", flush=True)
+        for name in r['failed']:
+            print(f'    FAILED {name}', flush=True)
         for ln in r['slowest']:
             print(f'    {ln}', flush=True)
     idle = [r['pytest_s'] for r in runs if not r['load_cores']]

@@ -17,6 +17,7 @@ Fixtures
 Markers: ``ros`` (talks DDS / starts nodes), ``slow`` (takes more than a few seconds).
 """
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -35,7 +36,17 @@ _ISOLATION_VARS = ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_LOCALH
                    'ROS_STATIC_PEERS', 'ROS_DISCOVERY_SERVER', 'ROS_SUPER_CLIENT')
 
 
+def _default_signal_dispositions() -> None:
+    """SIGINT, SIGTERM and SIGHUP as a terminal gives them. A suite started in the background of a
+    script (SIGINT ignored) or under nohup (SIGHUP ignored) would hand the ignored signal to every process
+    it starts, and the tests that stop processes with signals would test something else."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(sig) == signal.SIG_IGN:
+            signal.signal(sig, signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL)
+
+
 def pytest_configure(config):
+    _default_signal_dispositions()
     config.addinivalue_line('markers', 'ros: talks DDS or starts ROS 2 nodes (isolated domain)')
     config.addinivalue_line('markers', 'slow: takes more than a few seconds')
     lease = claim_domain_id()
