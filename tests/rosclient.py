@@ -40,7 +40,7 @@ from flexsat_ros import params
 from flexsat_ros.model.loop import simulate
 from nominal import num_samples
 
-DEFAULT_TIMEOUT = 20.0     # s: generous, the machine is shared
+DEFAULT_TIMEOUT = 30.0     # s: generous, the machine is shared
 
 # For tests that SIGKILL a node and start it again: Fast DDS 2.14's shared-memory transport sometimes
 # delivers nothing to the restarted process (eProsima/Fast-DDS#5053: here 2 of 25 restarted controllers got

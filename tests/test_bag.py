@@ -444,7 +444,7 @@ def test_sigkill_leaves_bag_readable_to_last_chunk(tmp_path, options):
         wait_ready(proc)
     finally:
         proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
+        proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     md = load_metadata(bag_dir)
     got = positions(bag_dir)

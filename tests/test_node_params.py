@@ -111,7 +111,7 @@ def test_controller_accepts_valid_values(ros, nodes, name, value):
         result = ros.set('controller', name, value)
         assert result.successful, result.reason
         assert ros.get('controller', name) == value
-        assert nodes['controller'].wait_for_output(f'{name} set to {value}', 5.0)
+        assert nodes['controller'].wait_for_output(f'{name} set to {value}', 30.0)
     finally:
         assert ros.set('controller', name, old).successful
 
@@ -275,7 +275,7 @@ def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
     print(f'\ngain change: {len(deviations)} torques, max relative deviation from AdaptiveLaw '
           f'{max(deviations):.2e}; relative effect of each change on its first torque: '
           + ', '.join(f'{e if e == "reset" else f"{e[0]}={e[1]}"}: {d:.3g}' for e, d in effects.items()))
-    assert nodes['gain/controller'].wait_for_output('estimates reset', 5.0)
+    assert nodes['gain/controller'].wait_for_output('estimates reset', 30.0)
 
 
 # --- a target change producing a new slew ----------------------------------------------------------

@@ -47,11 +47,14 @@ def test_node_help_prints_usage_and_exits():
                                    stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                    stderr=subprocess.PIPE, text=True)
             for node, module in interface.NODES.items()}
-    for node, proc in runs.items():
-        try:
-            out, err = proc.communicate(timeout=60)
-        finally:
+    try:
+        outputs = {node: proc.communicate(timeout=60) for node, proc in runs.items()}
+    finally:
+        for proc in runs.values():
             proc.kill()
+            proc.wait()
+    for node, (out, err) in outputs.items():
+        proc = runs[node]
         assert proc.returncode == 0, f'{node} --help: {err}'
         assert out.startswith('usage:'), f'{node} --help printed {out[:200]!r}'
         assert 'error' not in err.lower() and '[INFO]' not in out + err, f'{node} started: {err}'

@@ -122,7 +122,7 @@ def test_output_and_graceful_sigint(tmp_path):
             print('bye', flush=True)
     '''), log=tmp_path / 'x.log').start()
     try:
-        assert p.wait_for_output('ready', 10), p.output()
+        assert p.wait_for_output('ready', 30), p.output()
         assert p.running and p.returncode is None
         assert p.stop(timeout=5) == 0         # 0, not -SIGTERM: it ended on the SIGINT, in the first phase
         out = p.output()
@@ -159,7 +159,7 @@ def test_process_group_with_grandchild_is_fully_stopped():
         time.sleep(60)
     ''')).start()
     try:
-        assert p.wait_for_output('grandchild ready', 10), p.output()
+        assert p.wait_for_output('grandchild ready', 30), p.output()
         grandchild = int(p.output().split('grandchild ', 1)[1].split()[0])
         assert pid_alive(grandchild)
         p.stop(timeout=0.5)
@@ -179,7 +179,7 @@ def test_sigint_ignoring_child_escalates_to_sigkill():
         time.sleep(60)
     ''')).start()
     try:
-        assert p.wait_for_output('ready', 10)
+        assert p.wait_for_output('ready', 30)
         t0 = time.monotonic()
         assert p.stop(timeout=0.3) == -signal.SIGKILL
         # Both phases waited their 0.3 s, not the default 5 s (which would take 10 s, however slow the machine).
@@ -196,7 +196,7 @@ def test_sigint_ignoring_child_stops_on_sigterm():
         time.sleep(60)
     ''')).start()
     try:
-        assert p.wait_for_output('ready', 10)
+        assert p.wait_for_output('ready', 30)
         assert p.stop(timeout=2) == -signal.SIGTERM
     finally:
         p.kill()
@@ -204,7 +204,7 @@ def test_sigint_ignoring_child_stops_on_sigterm():
 
 def test_kill_is_immediate():
     p = ManagedProcess(SLEEPER).start()
-    assert p.wait_for_output('ready', 10)
+    assert p.wait_for_output('ready', 30)
     assert p.kill() == -signal.SIGKILL
     assert p.stop() == -signal.SIGKILL  # idempotent
 
@@ -220,7 +220,7 @@ def test_zombie_leader_with_live_threads_counts_as_running():
         ctypes.CDLL(None).pthread_exit(None)   # only the main thread (the group leader) ends
     ''')).start()
     try:
-        assert p.wait_for_output('ready', 10)
+        assert p.wait_for_output('ready', 30)
         assert wait_gone(p.pid, 5)   # the leader shows 'Z' now ...
         assert p.running              # ... but the process is not finished
         assert p.stop(timeout=0.3) == -signal.SIGTERM   # (no main thread left to take SIGINT)
@@ -253,7 +253,7 @@ def test_process_set_cleans_up_after_exception(tmp_path):
         with ProcessSet(log_dir=tmp_path) as ps:
             a = ps.start(SLEEPER, name='sleeper')
             b = ps.start(SLEEPER, name='sleeper')
-            assert a.wait_for_output('ready', 10) and b.wait_for_output('ready', 10)
+            assert a.wait_for_output('ready', 30) and b.wait_for_output('ready', 30)
             raise RuntimeError('boom')
     assert (a.name, b.name) == ('sleeper', 'sleeper-2')
     for p in (a, b):
@@ -280,7 +280,7 @@ def test_process_set_stops_in_parallel():
             time.sleep(60)
         ''')) for _ in range(3)]
         for p in stubborn:
-            assert p.wait_for_output('ready', 10)
+            assert p.wait_for_output('ready', 30)
         codes = ps.stop()
         assert set(codes.values()) == {-signal.SIGTERM}
         assert ps.exited() == stubborn

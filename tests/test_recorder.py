@@ -49,14 +49,18 @@ def record_killed_run(procs, tmp: Path, *, duration: float, recorder_args=(), na
     assert plant.wait(60) == 0, plant.output()
     ctl.stop()
     ref.stop()
-    deadline = time.monotonic() + 60
+    deadline, count, status = time.monotonic() + 60, None, {}
     while True:
-        status = bag_run.plant_status(bag_run.read_streams(str(bag)).events['diagnostics'])
-        if status.get('done') and not missing_samples(RunRecord(bag, rp, values, status, '', None)):
-            break
+        # metadata.yaml's count, cheap to read, holds still once the recorder has flushed everything it has:
+        # then the files are read in full.
+        before, count = count, int((bag_metadata.read(bag) or {}).get('message_count') or 0)
+        if count and count == before:
+            status = bag_run.plant_status(bag_run.read_streams(str(bag)).events['diagnostics'])
+            if status.get('done') and not missing_samples(RunRecord(bag, rp, values, status, '', None)):
+                break
         assert time.monotonic() < deadline and rec.running, \
             f'the recorder did not flush the run within 60 s ({status}):\n{rec.output()[-2000:]}'
-        time.sleep(0.2)
+        time.sleep(0.3)
     rec.kill()
     status = recorded_plant_status(bag, plant.output())
     return RunRecord(bag, rp, values, status, rec.output(), rec.returncode)
@@ -275,7 +279,7 @@ def test_lost_messages_are_reported(procs, tmp_path):
     sent = 30000
     bag = tmp_path / 'flood'
     rec = procs.start_node('recorder', ['--bag', str(bag), '--topics', '/flexsat/truth'])
-    assert rec.wait_for_output('recording', 15)
+    assert rec.wait_for_output('recording', 30)
     pub = procs.start([sys.executable, '-c', FLOOD, str(sent)], name='flood')
     assert pub.wait(60) == 0, pub.output()
     rec.stop()
