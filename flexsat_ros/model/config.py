@@ -6,9 +6,12 @@ the table's names (flexsat_ros.params) onto the paper's symbols. No defaults her
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from .adaptive import Gains
-from .spacecraft import SpacecraftParams, orbit_rate
+
+if TYPE_CHECKING:
+    from .spacecraft import SpacecraftParams
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,9 @@ def period_ns(rate_hz: float) -> int:
 
 
 def spacecraft_params(values: dict) -> SpacecraftParams:
+    # Imported here: the law's and the generator's configs (the controller, the reference) need no plant
+    # model, and the plant model's module brings scipy (a third of a node's start-up).
+    from .spacecraft import SpacecraftParams, orbit_rate
     return SpacecraftParams(num_modes=int(values['num_modes']), J=values['hub_inertia'],
                             J1=values['appendage_inertia'], rho=values['mass_per_length'],
                             EI=values['bending_stiffness'], CI=values['damping_coefficient'],

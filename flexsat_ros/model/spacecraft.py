@@ -153,7 +153,7 @@ class Spacecraft:
     def rhs(self, x: np.ndarray, torque: float) -> np.ndarray:
         """dx/dt of the full nonlinear model, solved with a dense M(p) (reference implementation)."""
         n = self.N
-        qdd = scipy.linalg.solve(self.mass_matrix(x[1:n + 1]), self.forces(x, torque), assume_a='pos')
+        qdd = np.linalg.solve(self.mass_matrix(x[1:n + 1]), self.forces(x, torque))
         return np.concatenate([x[n + 1:], qdd])
 
     # --- linear model (13) ---------------------------------------------------------------------------
