@@ -55,7 +55,7 @@ def record_killed_run(procs, tmp: Path, *, duration: float, recorder_args=(), na
         # then the files are read in full.
         before, count = count, int((bag_metadata.read(bag) or {}).get('message_count') or 0)
         if count and count == before:
-            status = bag_run.plant_status(bag_run.read_streams(str(bag)).events['diagnostics'])
+            status = bag_run.plant_status(bag_run.read_streams(str(bag)).events['diagnostics']) or {}
             if status.get('done') and not missing_samples(RunRecord(bag, rp, values, status, '', None)):
                 break
         assert time.monotonic() < deadline and rec.running, \

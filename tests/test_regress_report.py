@@ -11,12 +11,13 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 
 import pytest
 
 from flexsat_ros import interface as m
 from flexsat_ros import params
-from flexsat_ros.bag import BagWriter, read_bag
+from flexsat_ros.bag import BagError, BagWriter, read_bag
 from flexsat_ros.bag import run as bag_run
 from flexsat_ros.tools import cli
 from rosclient import ros  # noqa: F401  (fixture)
@@ -226,6 +227,14 @@ def test_regress_applies_two_live_gain_changes_at_their_samples(procs, ros, tmp_
     assert cli.main(['regress', str(bag), '-p', 'gamma:=0.01']) == 1     # (-p: the recorded changes not applied)
 
 
+def plant_status_recorded(bag) -> bool:
+    try:
+        return bag_run.plant_status(bag_run.read_streams(str(bag), roles=(), events=('diagnostics',))
+                                    .events['diagnostics']) is not None
+    except (OSError, BagError):
+        return False                      # not written yet
+
+
 def test_interrupted_run_is_partial(procs, ros, tmp_path, capsys):
     """The recorder stopped (SIGINT) while the plant flies (held at t = 1 s until then): the bag is finished
     but partial; report says why, regress refuses it (exit 4) unless told to accept it."""
@@ -233,6 +242,12 @@ def test_interrupted_run_is_partial(procs, ros, tmp_path, capsys):
 
     def stop_early(rec):
         ros.wait_for(lambda: relay.held, 60, 'the reference stamped 1 s')
+        # the recorder must have heard the plant (its 1 Hz status) to call the run "stopped before the
+        # plant finished": wait until its files (flushed every 0.05 s) hold a plant status.
+        deadline = time.monotonic() + 60
+        while not plant_status_recorded(tmp_path / 'cut'):
+            assert time.monotonic() < deadline and rec.running, f'no plant status recorded:\n{rec.output()}'
+            time.sleep(0.1)
         rec.stop()
         assert rec.returncode == 0, rec.output()
         assert 'run partial: stopped before the plant finished' in rec.output()
