@@ -42,11 +42,6 @@ from nominal import num_samples
 
 DEFAULT_TIMEOUT = 30.0     # s: generous, the machine is shared
 
-# For tests that SIGKILL a node and start it again: Fast DDS 2.14's shared-memory transport sometimes
-# delivers nothing to the restarted process (eProsima/Fast-DDS#5053: here 2 of 25 restarted controllers got
-# no measurement in 60 s; 0 of 30 over UDP). README "Robustness" tells users the same.
-RESTART_TRANSPORT = {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}
-
 # Our subscriptions: the loop topics' reliability and durability, but a deeper reader history than the
 # nodes' writers (LOOP_QOS): a Python executor that falls behind a lockstep run (several hundred
 # messages a second on three topics) must not see the oldest samples overwritten in its reader queue.

@@ -16,7 +16,7 @@ from flexsat_ros.model.config import period_ns
 from flexsat_ros.tools.hostile import EXTREME_PARAMETERS, Attacker, malformed
 from nominal import num_samples
 from rosclient import (COLLECT_QOS, Loop, compare_with_simulate, node_status, ros, topic,  # noqa: F401
-                       RESTART_TRANSPORT, wait_exit, write_params)
+                       wait_exit, write_params)
 
 pytestmark = pytest.mark.ros
 
@@ -95,7 +95,6 @@ def test_reference_killed_and_restarted_mid_run_equals_simulate(procs, ros, tmp_
     """A reference SIGKILLed mid-run and started again joins the run at t = 0 (the latched run id): it
     computes the same v(t), the plant waits for the answers (long torque_timeout), and the run still
     equals simulate()."""
-    procs.env.update(RESTART_TRANSPORT)
     ns = '/refkill'
     values = dict(A1, duration=2.0, torque_timeout=60.0)
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)

@@ -20,7 +20,7 @@ from flexsat_ros import params
 from flexsat_ros.model.config import period_ns, plant_config
 from flexsat_ros.model.loop import PlantModel, simulate
 from nominal import num_samples
-from rosclient import (RESTART_TRANSPORT, Loop, Responder, compare_with_simulate, diagnostics_inbox,  # noqa: F401
+from rosclient import (Loop, Responder, compare_with_simulate, diagnostics_inbox,  # noqa: F401
                        node_args, node_status, rel_dev, ros, topic, truth_arrays, wait_exit, write_params)
 
 # A plant driven by the test (Responder) waits for no named controller or reference node.
@@ -208,7 +208,6 @@ def test_controller_sigkill_and_restart(procs, ros, tmp_path):
     a new controller process picks the loop up to the last sample; the run completes, unhealthy.
     Judged from the plant (its truth and status): our own subscription may match the new controller's
     publisher late (discovery), and then never sees its first torques (volatile)."""
-    procs.env.update(RESTART_TRANSPORT)
     values = dict(A1, duration=6.0, torque_timeout=0.2)
     K, T, ns = num_samples(values), period_ns(values['rate_hz']), '/kill'
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)

@@ -41,6 +41,10 @@ def test_namespaces_reach_only_each_other(hosts):
         addrs = subprocess.run(['ip', '-n', hosts.names[host], '-o', '-4', 'addr'], capture_output=True,
                                text=True, check=True).stdout
         assert sorted(line.split()[1] for line in addrs.splitlines()) == sorted(['lo', hosts.veth[host]])
+        # operational before any node starts: Fast DDS takes only RUNNING interfaces' addresses
+        link = subprocess.run(['ip', '-n', hosts.names[host], '-o', 'link', 'show', 'dev', hosts.veth[host]],
+                              capture_output=True, text=True, check=True).stdout
+        assert ' state UP ' in link and 'NO-CARRIER' not in link, link
 
 
 def test_lockstep_across_two_hosts_equals_sim(hosts, tmp_path):

@@ -2,20 +2,23 @@
 
 Each namespace holds its loopback and one end of the veth pair, with the only addresses it has; there is
 no route out, so no traffic leaves the two. A process runs in a namespace under ``ip netns exec``.
-DDS between them is real UDP (Fast DDS with its UDPv4 transport only: no shared memory, which would cross
-namespaces through /dev/shm), and discovery across the veth is unicast to the static peer: automatic
+DDS between them is real UDP, and discovery across the veth is unicast to the static peer: automatic
 discovery stays on the namespace's own loopback (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; OFF would
-disable the static peers too) and ROS_STATIC_PEERS names the other namespace's address.
+disable the static peers too) and ROS_STATIC_PEERS names the other namespace's address. (Under LOCALHOST
+rmw_fastrtps sets its own transports, UDPv4 and shared memory, whatever FASTDDS_BUILTIN_TRANSPORTS says;
+shared memory carries only what stays on one host, as Fast DDS tells hosts apart by their addresses.)
 Creating namespaces needs root (CAP_NET_ADMIN); :class:`NamespaceError` says so when it is refused.
 """
 from __future__ import annotations
 
 import os
 import subprocess
+import time
 from typing import Mapping, Sequence
 
 SUBNET = '10.203.{}.{}'      # /30 per pair of namespaces, the third octet from the process id
 HOSTS = ('plant', 'controller')
+LINK_TIMEOUT = 30.0          # s for the veth pair to carry traffic once both ends are up
 
 
 class NamespaceError(RuntimeError):
@@ -54,10 +57,25 @@ class TwoHosts:
                 _ip('-n', ns, 'addr', 'add', f'{self.address[h]}/30', 'dev', self.veth[h])
                 _ip('-n', ns, 'link', 'set', self.veth[h], 'up')
                 _ip('-n', ns, 'link', 'set', 'lo', 'up')
+            self._wait_running()
         except BaseException:
             self.remove()
             raise
         return self
+
+    def _wait_running(self, timeout: float = LINK_TIMEOUT) -> None:
+        # An end set up is operational (RUNNING) only when the kernel's link watch gets to it, up to 1 s
+        # later (measured: the second end 0.26-0.37 s). Fast DDS reads the addresses of RUNNING interfaces
+        # once, at participant creation: a node created before then finds none but loopback, takes the
+        # no-address host id, advertises only 127.0.0.1 and is never found from the other host
+        # (measured: the plant waited for the controller in 3 of 4 realtime runs).
+        deadline = time.monotonic() + timeout
+        for h in HOSTS:
+            while ' state UP ' not in subprocess.run(['ip', '-n', self.names[h], '-o', 'link', 'show', 'dev',
+                                                      self.veth[h]], capture_output=True, text=True).stdout:
+                if time.monotonic() > deadline:
+                    raise NamespaceError(f'{self.veth[h]} in {self.names[h]} not running after {timeout:g} s')
+                time.sleep(0.05)
 
     def __exit__(self, *exc) -> None:
         self.remove()
@@ -79,8 +97,7 @@ class TwoHosts:
 
     def env(self, host: str, base: Mapping[str, str]) -> dict[str, str]:
         env = dict(base)
-        env.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_STATIC_PEERS=self.peer(host),
-                   FASTDDS_BUILTIN_TRANSPORTS='UDPv4')
+        env.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_STATIC_PEERS=self.peer(host))
         return env
 
     def veth_packets(self, host: str) -> int:
