@@ -4,6 +4,7 @@ each node is interrupted in the middle of the loop. The loop nodes must keep run
 rejected by reason on /diagnostics, and the run must still equal simulate() where the faults cannot
 change it.
 """
+import collections
 import signal
 import struct
 
@@ -13,6 +14,7 @@ from sensor_msgs.msg import JointState
 from flexsat_ros import interface as m
 from flexsat_ros import params
 from flexsat_ros.model.config import period_ns
+from flexsat_ros.nodes import checks
 from flexsat_ros.tools.hostile import EXTREME_PARAMETERS, Attacker, malformed
 from nominal import num_samples
 from rosclient import (COLLECT_QOS, Loop, compare_with_simulate, node_status, ros, topic,  # noqa: F401
@@ -48,6 +50,25 @@ class Rogue:
         return self.key(msg) in self.torques
 
 
+def test_measurement_check_holds_jointstate_to_its_definition():
+    """sensor_msgs/JointState: names unique, each array empty or as long as the names."""
+    def check(**fields):
+        msg = JointState(**fields)
+        msg.header.stamp.sec = 2
+        return checks.measurement(msg)
+    assert check(name=['yaw', 'pitch'], position=[9.0, 0.25], velocity=[9.0, -0.5]) == (2_000_000_000, 0.25, -0.5)
+    assert check(name=['pitch'], position=[0.25], velocity=[-0.5], effort=[3.0])[1:] == (0.25, -0.5)
+    for fields, why in [(dict(name=['pitch', 'pitch'], position=[0.1, 0.2], velocity=[0.0, 0.0]), 'joint'),
+                        (dict(name=['pitch'], position=[0.1, 0.2], velocity=[0.0]), 'shape'),
+                        (dict(name=['pitch'], position=[0.1], velocity=[0.0, 1.0]), 'shape'),
+                        (dict(name=['pitch', 'yaw'], position=[0.1], velocity=[0.0]), 'shape'),
+                        (dict(name=['pitch'], position=[0.1], velocity=[0.0], effort=[1.0, 2.0]), 'shape'),
+                        (dict(name=['pitch'], position=[], velocity=[0.0]), 'shape')]:
+        with pytest.raises(checks.Invalid) as exc:
+            check(**fields)
+        assert exc.value.reason == why, (fields, str(exc.value))
+
+
 def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
     """Every malformed message is rejected at the node it reaches and counted by reason; none reaches a
     model: the run equals simulate() to round-off, healthy, every node still running."""
@@ -61,10 +82,15 @@ def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
     assert rogue.fired == {10, 40, 70}
     plant = run['status']
     assert plant['healthy'] is True and plant['timeouts'] == 0, plant
-    # Per firing, at the controller: 2 without the joint (empty, yaw/roll), 1 without values, 2 non-finite
-    # measurements and 2 non-finite references, 1 reference in the wrong frame, 1 stale measurement.
-    want_ctl = {'fault.joint': 6, 'fault.shape': 3, 'fault.nonfinite': 12, 'fault.frame': 3, 'fault.stale': 3,
-                'fault.run': 1}
+    # At the controller, per firing: every malformed measurement and reference, by its reason (joint 3, shape
+    # 3, nonfinite 4, frame 1, stale 1); the run start without id at least once.
+    want_ctl = collections.Counter()
+    for topic_, _, why in malformed(T, T) * len(rogue.fired):
+        if topic_ in (m.MEASUREMENT, m.REFERENCE):
+            want_ctl[f'fault.{why}'] += 1
+    want_ctl['fault.run'] = 1
+    assert want_ctl == {'fault.joint': 9, 'fault.shape': 9, 'fault.nonfinite': 12, 'fault.frame': 3,
+                        'fault.stale': 3, 'fault.run': 1}
     ctl = node_status(ros, loop.diag, 'controller', ns,
                       until=lambda st: all(st.get(k, 0) >= n for k, n in want_ctl.items()))
     ref = node_status(ros, loop.diag, 'reference', ns,

@@ -27,14 +27,19 @@ def _frame(msg, frame: str, what: str) -> None:
 
 
 def measurement(msg) -> tuple[int, float, float]:
-    """(t_ns, psi, psi_dot) of a sensor_msgs/JointState on the measurement topic."""
+    """(t_ns, psi, psi_dot) of a sensor_msgs/JointState on the measurement topic.
+
+    As sensor_msgs/JointState defines it: names unique, each of position, velocity, effort empty or as
+    long as the names (here position and velocity must be given)."""
     names = list(msg.name)
     if m.MEASUREMENT_JOINT not in names:
         raise Invalid('joint', f'measurement without joint {m.MEASUREMENT_JOINT!r} (joints {names})')
+    if len(set(names)) != len(names):
+        raise Invalid('joint', f'measurement with a joint named twice (joints {names})')
+    n, n_p, n_v, n_e = len(names), len(msg.position), len(msg.velocity), len(msg.effort)
+    if n_p != n or n_v != n or n_e not in (0, n):
+        raise Invalid('shape', f'measurement with {n} names, {n_p} positions, {n_v} velocities, {n_e} efforts')
     i = names.index(m.MEASUREMENT_JOINT)
-    if len(msg.position) <= i or len(msg.velocity) <= i:
-        raise Invalid('shape', f'measurement with {len(names)} names, {len(msg.position)} positions, '
-                               f'{len(msg.velocity)} velocities')
     psi, psi_dot = msg.position[i], msg.velocity[i]
     _finite('measurement', psi, psi_dot)
     return m.to_ns(msg.header.stamp), psi, psi_dot

@@ -42,6 +42,9 @@ def malformed(t_ns: int, T_ns: int) -> list[tuple[m.Topic, object, str]]:
     meas = [(JointState(), 'joint'),                                            # empty arrays
             (JointState(name=['pitch']), 'shape'),                              # no values
             (JointState(name=['yaw', 'roll'], position=[0.3, 0.1], velocity=[0.0, 0.0]), 'joint'),
+            (JointState(name=['pitch', 'pitch'], position=[0.4, 0.4], velocity=[0.0, 0.0]), 'joint'),
+            (JointState(name=['pitch'], position=[0.4, 9.0], velocity=[0.0]), 'shape'),   # more values than names
+            (JointState(name=['pitch'], position=[0.4], velocity=[0.0], effort=[1.0, 2.0]), 'shape'),
             (JointState(name=['pitch'], position=[NAN], velocity=[0.0]), 'nonfinite'),
             (JointState(name=['pitch'], position=[0.2], velocity=[INF]), 'nonfinite')]
     out = [(m.MEASUREMENT, _stamped(msg, t_ns), why) for msg, why in meas]
