@@ -86,6 +86,8 @@ class Param:
         return self._number(value, fail)
 
     def _number(self, value: Any, fail) -> float | int:
+        if isinstance(value, str) and (hint := yaml11_number(value, integer=self.kind == 'int')):
+            fail(f'expected a number, got the text {value!r} (YAML 1.1, as ROS reads it: write {hint})')
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             fail(f'expected a number, got {value!r}')
         if self.kind == 'int':
@@ -102,6 +104,25 @@ class Param:
         if self.high is not None and (value > self.high or (self.high_open and value == self.high)):
             fail(f'{value!r} is out of range')
         return value
+
+
+def yaml11_number(text: str, integer: bool = False) -> str | None:
+    """How to write the number ``text`` so that YAML 1.1 (ROS parameter files, ``ros2 param set``) reads
+    a number: '1e12' -> '1.0e+12' (an integer's digits if ``integer``); None if ``text`` is no number."""
+    try:
+        x = float(text)
+    except ValueError:
+        return None
+    if not math.isfinite(x):
+        return None
+    if integer and x.is_integer() and abs(x) < 2 ** 53:
+        return str(int(x))
+    mantissa, e, exponent = text.strip().lower().partition('e')
+    if e:       # YAML 1.1 wants a dot in the mantissa and a sign in the exponent
+        s = f"{mantissa if '.' in mantissa else mantissa + '.0'}e{'' if exponent[:1] in '+-' else '+'}{exponent}"
+    else:
+        s = repr(x)
+    return s if yaml.safe_load(s) == x else None
 
 
 def _p(*args, **kw) -> Param:
@@ -128,8 +149,8 @@ TABLE: tuple[Param, ...] = (
     _p('orbit_altitude', 'plant', 'float', 400e3, 'h', 'm', 'circular orbit altitude (sets Omega)',
        0.0, 1e9),
     # plant: run
-    _p('rate_hz', 'plant', 'float', 100.0, '1/T', 'Hz', 'control (sample and hold) rate', 0.0, 10000.0,
-       low_open=True),
+    _p('rate_hz', 'plant', 'float', 100.0, '1/T', 'Hz', 'control (sample and hold) rate (a period of at most 1000 s)',
+       1e-3, 10000.0),
     _p('duration', 'plant', 'float', 200.0, 't_f', 's', 'length of the run in sim time', 0.0, 1e9,
        low_open=True),
     _p('clock_mode', 'plant', 'str', 'lockstep', '-', '-',

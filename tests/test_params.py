@@ -89,7 +89,7 @@ def test_markdown_table_lists_every_parameter():
     ('num_modes', 5.0, 5), ('num_modes', 100, 100), ('lam', 3, 3.0), ('rate_hz', 10000, 10000.0),
     ('damping_coefficient', 0, 0.0), ('sigma', 0.0, 0.0), ('Gamma', (1, 2, 3), [1.0, 2.0, 3.0]),
     ('disturbance_enabled', True, True), ('clock_mode', 'realtime', 'realtime'),
-    ('ky_hat_initial', -1e9, -1e9)])
+    ('ky_hat_initial', -1e9, -1e9), ('rate_hz', 1e-3, 1e-3)])
 def test_check_accepts_and_converts(name, value, converted):
     out = params.check(name, value)
     assert out == converted and type(out) is type(converted)
@@ -122,9 +122,11 @@ def test_range_texts():
 
 
 @pytest.mark.parametrize('name, value', [('gamma', 1e-320), ('omega_c', 1e308), ('torque_timeout', 1e-300),
+                                         ('rate_hz', 1e-300), ('rate_hz', 9e-4),
                                          ('duration', 1e12), ('Gamma', [0.02, 1e-320, 0.04])])
 def test_values_that_break_the_mathematics_are_out_of_range(name, value):
-    """In-range values must keep the law, generator and loop finite: 1/gamma, expm(A1 dt), timeouts."""
+    """In-range values must keep the law, generator and loop finite: 1/gamma, expm(A1 dt), timeouts, the
+    period in integer nanoseconds."""
     with pytest.raises(params.ParameterError, match='out of range'):
         params.check(name, value)
     assert BY_NAME['rate_convention'].range_text() == 'one of divide, multiply, mixed'
@@ -143,3 +145,16 @@ def test_paper_cases_differ_from_defaults_only_where_the_case_says(case, differe
     for node, body in doc.items():
         for name in body['ros__parameters']:
             assert BY_NAME[name].node == node.rsplit('/', 1)[-1]
+
+
+@pytest.mark.parametrize('name, text, hint', [('ky_hat_initial', '1e12', '1.0e+12'), ('duration', '1.0e8', '1.0e+8'),
+                                              ('gamma', '2E-3', '2.0e-3'), ('num_modes', '1e1', '10')])
+def test_a_number_yaml_reads_as_text_is_refused_with_how_to_write_it(name, text, hint):
+    """YAML 1.1 (ROS params files, ros2 param set) reads 1e12 as text: the error says what to write."""
+    with pytest.raises(ParameterError) as err:
+        params.resolve(None, [f'{name}:={text}'])
+    msg = str(err.value)
+    assert f'write {hint}' in msg and '\n' not in msg
+    assert params.check(name, yaml.safe_load(hint)) == float(text)
+    assert params.yaml11_number('abc') is None and params.yaml11_number('nan') is None
+    assert params.yaml11_number('1.0e308') == '1.0e+308'

@@ -154,7 +154,9 @@ BAD = [
     (['-p', 'Gamma:=[0.1, .nan, 0.2]'], 'Gamma', '3 numbers'),
     (['-p', 'Gamma:=[0.1, 0.2]'], 'Gamma', '3 numbers'),
     (['-p', 'rate_convention:=sideways'], 'rate_convention', 'divide, multiply, mixed'),
-    (['-p', 'rate_hz:=0'], 'rate_hz', '(0, 10000]'),
+    (['-p', 'rate_hz:=0'], 'rate_hz', '[0.001, 10000]'),
+    (['-p', 'rate_hz:=1.0e-300'], 'rate_hz', '[0.001, 10000]'),
+    (['-p', 'omega_c:=1e12'], 'write 1.0e+12', '(0, 100]'),
     (['-p', 'lam'], 'lam', 'name:=value'),
 ]
 
