@@ -111,3 +111,46 @@ def test_launch_plan_is_the_sil_node_set(tmp_path, monkeypatch):
     assert params.resolve(plan(str(REPO / 'config' / 'A2.yaml'))['plant'][2])['clock_mode'] == 'lockstep'
     with pytest.raises(params.ParameterError, match='clock_mode'):
         plan(str(REPO / 'config' / 'A1.yaml'), bag_dir, 'sometimes')
+
+
+# import name -> (package.xml key, PyPI distribution) of every third-party module the package imports;
+# None for the PyPI name of a ROS package (from the ROS install, or the ros-jazzy-* wheels).
+THIRD_PARTY = {'numpy': ('python3-numpy', 'numpy'), 'scipy': ('python3-scipy', 'scipy'),
+               'yaml': ('python3-yaml', 'pyyaml'), 'mcap': ('mcap', 'mcap'),
+               'zstandard': ('python3-zstandard', 'zstandard'), 'hdrh': ('python3-hdrhistogram-pip', 'hdrhistogram'),
+               'matplotlib': ('python3-matplotlib', 'matplotlib'), 'tqdm': ('python3-tqdm', 'tqdm'),
+               'pyarrow': ('python3-pyarrow-pip', 'pyarrow')}
+OPTIONAL = {'dask', 'distributed'}      # extras_require 'cluster': flexsat campaign run --scheduler
+
+
+def imported_modules() -> set[str]:
+    """Top-level names of every absolute import in the package and the launch file, nested ones too."""
+    names = set()
+    for path in [*(REPO / 'flexsat_ros').rglob('*.py'), LAUNCH]:
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names |= {a.name.split('.')[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names.add(node.module.split('.')[0])
+    return names - set(sys.stdlib_module_names) - {'flexsat_ros'}
+
+
+def test_package_xml_and_setup_declare_every_import():
+    """What a ROS user's rosdep and a pip user's install bring is what the code imports."""
+    import xml.etree.ElementTree as ET
+    declared = {e.text for e in ET.parse(REPO / 'package.xml').getroot().iter('exec_depend')}
+    requires = {r.split(';')[0].split('[')[0].split('>')[0].split('=')[0].strip().lower()
+                for r in importlib.metadata.requires('flexsat_ros') or []}
+    used = imported_modules()
+    assert {'rclpy', 'launch', 'numpy'} <= used                # the scan sees imports at all
+    unknown = used - set(THIRD_PARTY) - OPTIONAL
+    ros = {name for name in unknown if name in ('rclpy', 'launch', 'launch_ros', 'ament_index_python')
+           or name.endswith(('_msgs', '_interfaces', '_srvs'))}
+    assert unknown == ros, f'imports with no declared package: {sorted(unknown - ros)}'
+    assert ros <= declared, f'ROS packages missing from package.xml: {sorted(ros - declared)}'
+    for name in used & set(THIRD_PARTY):
+        key, dist = THIRD_PARTY[name]
+        assert key in declared, f'{name}: package.xml lacks {key}'
+        assert dist in requires, f'{name}: setup.py install_requires lacks {dist}'
+    extras = importlib.metadata.metadata('flexsat_ros').get_all('Requires-Dist') or []
+    assert all(any(r.startswith(o) and 'extra == "cluster"' in r for r in extras) for o in used & OPTIONAL)
