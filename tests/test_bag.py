@@ -6,6 +6,7 @@ each type's RIHS01 hash against the embedded definitions). Crash cases run the w
 child process (tests/bag_writer_child.py) and stop it with SIGKILL / SIGINT / SIGTERM.
 """
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -31,6 +32,7 @@ from sensor_msgs.msg import JointState
 from flexsat_ros import bag
 from flexsat_ros.bag import BagError, BagExistsError, BagReader, BagWriter, bag_info, read_bag, recover
 from flexsat_ros.interface import BAG_RUN_STATUS
+from flexsat_ros.tools import cli
 
 CHILD = Path(__file__).with_name('bag_writer_child.py')
 LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
@@ -592,3 +594,77 @@ def test_read_errors(tmp_path, sample):
     with pytest.raises(BagError, match='missing: run1_0.mcap') as e:
         bag_info(missing)
     assert one_line(e)
+
+
+# ------------------------------------------------------------------------ flexsat bag recover refuses
+
+def unfinished_bag(bag_dir):
+    """A bag whose one file lost its summary and footer and a third of its data, as a killed writer leaves it."""
+    write_sample(bag_dir, n=10)
+    path = bag_dir / f'{bag_dir.name}_0.mcap'
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) * 2 // 3])
+    assert not bag_info(bag_dir).complete   # recover would finish it
+    return bag_dir
+
+
+def with_run_status(md, text):
+    doc = yaml.safe_load(md)
+    doc['rosbag2_bagfile_information']['custom_data'] = {BAG_RUN_STATUS: text}
+    return yaml.safe_dump(doc).encode()
+
+
+def refused_recover(capsys, bag_dir):
+    """The stderr line of a `flexsat bag recover` that must fail: exit 2, no output, no file changed."""
+    def files():
+        return {p.name: p.read_bytes() for p in bag_dir.iterdir()} if bag_dir.exists() else None
+    before = files()
+    assert cli.main(['bag', 'recover', str(bag_dir)]) == 2
+    out, err = capsys.readouterr()
+    assert out == '' and err.count('\n') == 1 and err.startswith('flexsat bag recover: error: ')
+    assert 'Traceback' not in err
+    assert files() == before
+    return err
+
+
+@pytest.mark.parametrize('edit, message', [
+    (lambda md: md + b'# caf\xe9\n', r'byte \d+ is not UTF-8'),
+    (lambda md: b'rosbag2_bagfile_information: [unclosed\n', r"not YAML \(expected ',' or ']'"),
+    (lambda md: b'- rosbag2_bagfile_information\n- files\n', 'no rosbag2_bagfile_information mapping'),
+    (lambda md: b'', 'no rosbag2_bagfile_information mapping'),
+], ids=['not_utf8', 'not_yaml', 'yaml_list', 'empty'])
+def test_recover_refuses_bad_metadata_yaml(tmp_path, capsys, edit, message):
+    bag_dir = unfinished_bag(tmp_path / 'bad')
+    path = bag_dir / 'metadata.yaml'
+    path.write_bytes(edit(path.read_bytes()))
+    err = refused_recover(capsys, bag_dir)
+    assert err.startswith(f'flexsat bag recover: error: {path} is not valid rosbag2 metadata: ')
+    assert re.search(message, err), err
+
+
+@pytest.mark.parametrize('status', ['[complete, partial', 'reasons: not a list'], ids=['not_yaml', 'reasons'])
+def test_recover_refuses_a_bad_run_status(tmp_path, capsys, status):
+    bag_dir = unfinished_bag(tmp_path / 'bad')
+    path = bag_dir / 'metadata.yaml'
+    path.write_bytes(with_run_status(path.read_bytes(), status))
+    err = refused_recover(capsys, bag_dir)
+    assert err == f'flexsat bag recover: error: {bag_dir}: custom_data {BAG_RUN_STATUS} is not a mapping ' \
+                  '{complete, partial, reasons}\n'
+
+
+def test_recover_refuses_an_empty_or_missing_directory(tmp_path, capsys):
+    (tmp_path / 'empty').mkdir()
+    assert refused_recover(capsys, tmp_path / 'empty') == \
+        f'flexsat bag recover: error: no .mcap files in bag directory {tmp_path / "empty"}\n'
+    assert refused_recover(capsys, tmp_path / 'nothing') == \
+        f'flexsat bag recover: error: bag directory not found: {tmp_path / "nothing"}\n'
+    assert not (tmp_path / 'nothing').exists()
+
+
+def test_recover_cli_finishes_an_unfinished_bag(tmp_path, capsys):
+    bag_dir = unfinished_bag(tmp_path / 'cut')
+    n = bag_info(bag_dir).message_count
+    assert cli.main(['bag', 'recover', str(bag_dir)]) == 0
+    out, err = capsys.readouterr()
+    assert out == f'flexsat bag recover: {bag_dir}: finished cut_0.mcap; {n} messages\n' and err == ''
+    assert bag_info(bag_dir).complete and load_metadata(bag_dir)['message_count'] == n

@@ -11,7 +11,7 @@ from flexsat_ros.model import margins as mg
 from flexsat_ros.model.config import period_ns, plant_config
 from flexsat_ros.model.loop import PlantModel
 from flexsat_ros.model.network import Impairment, LockstepLink
-from flexsat_ros.tools import cli
+from flexsat_ros.tools import cli, margins
 
 REPO = Path(__file__).resolve().parents[1]
 A1 = params.resolve(str(REPO / 'config' / 'A1.yaml'))
@@ -148,3 +148,48 @@ def test_margins_json_of_A1(capsys):
     assert out['unstable_without_delay'] is False and 'sim_delay_s' not in out
     assert out['table'] == [{'rate_hz': 100.0, 'ky_hat_initial': -1e5,
                              'critical_delay_s': out['critical_delay_s']}]
+
+
+RATE_RANGE = f'accepted: {params.BY_NAME["rate_hz"].range_text()}'
+GAIN_RANGE = f'accepted: {params.BY_NAME["ky_hat_initial"].range_text()}'
+
+
+@pytest.mark.parametrize('option, message', [
+    (['--rates', '0,-1'], f'--rates=0,-1: rate_hz: 0.0 is out of range; {RATE_RANGE}'),
+    (['--rates', 'nan'], f'--rates=nan: rate_hz: nan is not finite; {RATE_RANGE}'),
+    (['--rates', '100,inf'], f'--rates=100,inf: rate_hz: inf is not finite; {RATE_RANGE}'),
+    (['--rates', '100,,200'], f"--rates=100,,200: rate_hz: expected a number, got ''; {RATE_RANGE}"),
+    (['--rates='], f"--rates=: rate_hz: expected a number, got ''; {RATE_RANGE}"),
+    (['--rates', 'fast'], f"--rates=fast: rate_hz: expected a number, got 'fast'; {RATE_RANGE}"),
+    (['--gains=nan'], f'--gains=nan: ky_hat_initial: nan is not finite; {GAIN_RANGE}'),
+    (['--gains=-inf'], f'--gains=-inf: ky_hat_initial: -inf is not finite; {GAIN_RANGE}'),
+    (['--gains=-1e5,'], f"--gains=-1e5,: ky_hat_initial: expected a number, got ''; {GAIN_RANGE}"),
+    (['--gains=-1e5,1e13'], f'--gains=-1e5,1e13: ky_hat_initial: {1e13!r} is out of range; {GAIN_RANGE}'),
+], ids=['rate_0', 'rate_nan', 'rate_inf', 'rate_empty_item', 'rates_empty', 'rate_text', 'gain_nan',
+        'gain_minus_inf', 'gain_empty_item', 'gain_too_large'])
+def test_margins_refuses_bad_table_values_in_one_line(capsys, monkeypatch, option, message):
+    monkeypatch.setattr(margins, 'analyse', lambda *args: pytest.fail('computed despite bad input'))
+    assert cli.main(['margins', '--params-file', str(REPO / 'config' / 'A1.yaml'), *option]) == 2
+    out, err = capsys.readouterr()
+    assert out == '' and err == f'flexsat margins: error: {message}\n'
+
+
+def test_margins_refuses_a_plot_into_a_missing_directory_before_computing(capsys, monkeypatch, tmp_path):
+    monkeypatch.setattr(margins, 'analyse', lambda *args: pytest.fail('computed despite bad input'))
+    path = tmp_path / 'missing' / 'margins.png'
+    assert cli.main(['margins', '--params-file', str(REPO / 'config' / 'A1.yaml'), '--plot', str(path)]) == 2
+    out, err = capsys.readouterr()
+    assert out == '' and err == (f'flexsat margins: error: figure {path}: directory {path.parent} '
+                                 'does not exist\n')
+    assert not path.parent.exists()
+
+
+def test_margins_plot_keeps_an_existing_file(capsys, tmp_path):
+    taken = tmp_path / 'margins.png'
+    taken.write_bytes(b'keep me')
+    assert cli.main(['margins', '--params-file', str(REPO / 'config' / 'A1.yaml'), '--rates', '100',
+                     '--gains=-1e5', '--no-sim', '--plot', str(taken)]) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[-1] == f'figure: {tmp_path / "margins-2.png"}'
+    assert taken.read_bytes() == b'keep me'
+    assert (tmp_path / 'margins-2.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'

@@ -154,3 +154,33 @@ def test_package_xml_and_setup_declare_every_import():
         assert dist in requires, f'{name}: setup.py install_requires lacks {dist}'
     extras = importlib.metadata.metadata('flexsat_ros').get_all('Requires-Dist') or []
     assert all(any(r.startswith(o) and 'extra == "cluster"' in r for r in extras) for o in used & OPTIONAL)
+
+
+# Runs the flexsat CLI as in an interpreter without ROS 2's Python packages (a plain `pip install -e .`).
+WITHOUT_ROS = '''
+import sys
+class NoRos:
+    def find_spec(self, name, path=None, target=None):
+        root = name.split('.')[0]
+        if root in ('rclpy', 'rosidl_runtime_py') or root.endswith(('_msgs', '_interfaces', '_srvs')):
+            raise ModuleNotFoundError(f'No module named {name!r}', name=name)
+sys.meta_path.insert(0, NoRos())
+from flexsat_ros.tools import cli
+sys.exit(cli.main(sys.argv[1:]))
+'''
+
+
+@pytest.mark.parametrize('args, status', [(['--help'], 0), (['regress', '--help'], 0), (['sil', '--help'], 0),
+                                          (['sim', '-p', 'duration:=0.5'], 0), (['plant'], 2),
+                                          (['replay', '--help'], 2), (['sil', '-p', 'duration:=1.0'], 2)])
+def test_without_ros_the_cli_helps_and_names_what_is_missing(args, status, tmp_path):
+    """`flexsat --help`, `flexsat sim` and every subcommand's help need no ROS; what needs it says so."""
+    proc = subprocess.run([sys.executable, '-c', WITHOUT_ROS, *args], capture_output=True, text=True,
+                          cwd=tmp_path, timeout=120)
+    assert proc.returncode == status, proc.stderr
+    assert 'Traceback' not in proc.stderr
+    if status == 2:
+        line, = proc.stderr.strip().splitlines()
+        assert line.startswith(f'flexsat {args[0]}: error: ') and 'is not installed' in line, line
+        assert 'ros-jazzy-rclpy' in line
+        assert not any(tmp_path.iterdir()), 'it made files before saying so'

@@ -205,11 +205,13 @@ def is_finished(path) -> bool:
 def recover(bag_dir) -> list[str]:
     """Finish every unfinished .mcap of the bag, rewrite metadata.yaml from the files, mark it partial.
 
-    Returns the names of the files finished ([] if there were none)."""
+    Returns the names of the files finished ([] if there were none). BagError, before any file is
+    touched, for a bag no reader opens (no directory, no .mcap, a bad metadata.yaml or file) or whose
+    run status is not a mapping."""
     from .read import BagReader
     bag_dir = Path(bag_dir)
-    if not bag_dir.is_dir():
-        raise BagError(f'bag directory not found: {bag_dir}')
+    with BagReader(bag_dir) as reader:
+        status = _run_status(reader)
     done = []
     for path in sorted(bag_dir.glob('*.mcap')):
         if not is_finished(path):
@@ -223,7 +225,6 @@ def recover(bag_dir) -> list[str]:
     with BagReader(bag_dir) as reader:
         info = reader.metadata()
     custom = info['custom_data'] = dict(info['custom_data'] or {})
-    status = yaml.safe_load(custom.get(m.BAG_RUN_STATUS, '') or '') or {}
     reasons = list(status.get('reasons') or [])
     reasons.append(f'recovered: the writer stopped before finishing {", ".join(done)}')
     custom[m.BAG_RUN_STATUS] = metadata.dump({'complete': False, 'partial': True,
@@ -235,6 +236,19 @@ def recover(bag_dir) -> list[str]:
     return done
 
 
+def _run_status(reader) -> dict:
+    """The recorder's verdict in the bag's custom_data ({} without one); BagError if it is not a mapping
+    with a list of reasons."""
+    try:
+        status = yaml.safe_load(reader.custom_data.get(m.BAG_RUN_STATUS) or '') or {}
+    except yaml.YAMLError:
+        status = None
+    if not isinstance(status, dict) or not isinstance(status.get('reasons') or [], list):
+        raise BagError(f'{reader.bag_dir}: custom_data {m.BAG_RUN_STATUS} is not a mapping '
+                       '{complete, partial, reasons}')
+    return status
+
+
 def add_arguments(p) -> None:
     sub = p.add_subparsers(dest='bag_command', required=True, metavar='ACTION')
     r = sub.add_parser('recover', help='write the summary and footer of an unfinished bag '
@@ -243,13 +257,13 @@ def add_arguments(p) -> None:
 
 
 def run(a) -> int:
+    from .read import bag_info
     try:
         done = recover(a.bag)
+        info = bag_info(a.bag)
     except BagError as exc:
         print(f'flexsat bag recover: error: {exc}', file=sys.stderr)
         return 2
-    from .read import bag_info
-    info = bag_info(a.bag)
     print(f'flexsat bag recover: {a.bag}: ' + (f'finished {", ".join(done)}' if done else
                                                'every file already finished')
           + f'; {info.message_count} messages')

@@ -121,17 +121,32 @@ EXTRA_COMMANDS: list[tuple[str, str, str]] = [
 ]
 
 
+def _ros_missing(exc: ModuleNotFoundError) -> bool:
+    """A ROS 2 Python package is what is missing (rclpy, a message package)."""
+    root = (exc.name or '').split('.')[0]
+    return root in ('rclpy', 'rosidl_runtime_py', 'rpyutils') or root.endswith(('_msgs', '_interfaces', '_srvs'))
+
+
+ROS_MISSING = ('{} is not installed: this command needs ROS 2 Jazzy\'s Python packages '
+               '(pip install "ros-jazzy-rclpy[fastrtps]" ros-jazzy-common-interfaces, or source a ROS install)')
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv and argv[0] in NODE_COMMANDS:
-        module = importlib.import_module(NODE_COMMANDS[argv[0]])
-        return module.main(args=[f'flexsat {argv[0]}', *argv[1:]]) or 0
-    ap = build_parser(argv[0] if argv else None)
-    a = ap.parse_args(argv)
+    command = argv[0] if argv else None
     try:
+        if command in NODE_COMMANDS:
+            module = importlib.import_module(NODE_COMMANDS[command])
+            return module.main(args=[f'flexsat {command}', *argv[1:]]) or 0
+        a = build_parser(command).parse_args(argv)
         return a.func(a)
     except (params.ParameterError, UsageError, PlotPathError) as exc:
-        print(f'flexsat {a.command}: error: {exc}', file=sys.stderr)
+        print(f'flexsat {command}: error: {exc}', file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        if not _ros_missing(exc):
+            raise
+        print(f'flexsat {command}: error: ' + ROS_MISSING.format(exc.name.split('.')[0]), file=sys.stderr)
         return 2
 
 

@@ -31,9 +31,8 @@ def add_arguments(p) -> None:
                    help='set one parameter (repeatable)')
     p.add_argument('--json', action='store_true', help='print one JSON object')
     p.add_argument('--plot', metavar='FILE.png', help='stability boundary: delay against rate, per gain')
-    p.add_argument('--rates', type=_numbers, default=list(mg.TABLE_RATES), metavar='HZ,..',
-                   help='rate_hz values of the margin table (comma-separated)')
-    p.add_argument('--gains', type=_numbers, default=list(mg.TABLE_GAINS), metavar='KY,..',
+    p.add_argument('--rates', metavar='HZ,..', help='rate_hz values of the margin table (comma-separated)')
+    p.add_argument('--gains', metavar='KY,..',
                    help='ky_hat_initial values of the margin table (comma-separated; --gains=-1e5,-1e4)')
     p.add_argument('--no-sim', action='store_true', help='skip the nonlinear bisection')
     p.add_argument('--ros', action='store_true',
@@ -42,8 +41,22 @@ def add_arguments(p) -> None:
     p.add_argument('--realtime-duration', type=float, default=5.0, help='s of the realtime run')
 
 
-def _numbers(text: str) -> list[float]:
-    return [float(x) for x in text.split(',')]
+def _numbers(option: str, text: str | None, name: str, default) -> list[float]:
+    """The values of ``option`` (comma-separated), each in the range of the parameter ``name``;
+    ParameterError (one line) if one is not."""
+    if text is None:
+        return list(default)
+    try:
+        return [params.check(name, _number(x)) for x in text.split(',')]
+    except params.ParameterError as exc:
+        raise params.ParameterError(f'{option}={text}: {exc}') from None
+
+
+def _number(text: str) -> float | str:
+    try:
+        return float(text)
+    except ValueError:
+        return text   # params.check refuses it: not a number
 
 
 def ros_boundary(values: dict, center: float, steps: int, log) -> tuple[float | None, list]:
@@ -187,6 +200,11 @@ def plot(values: dict, out: dict, path: str, case: str) -> None:
 
 def run(a) -> int:
     import sys
+    from .report import plot_path
+    # Checked here, before any work: argparse would add its usage lines to the error.
+    a.rates = _numbers('--rates', a.rates, 'rate_hz', mg.TABLE_RATES)
+    a.gains = _numbers('--gains', a.gains, 'ky_hat_initial', mg.TABLE_GAINS)
+    a.plot = plot_path(a.plot)
     values = params.resolve(a.params_file, a.assignments)
     case = params.case_name(a.params_file)
     log = (lambda msg: None) if a.json else (lambda msg: print(msg, file=sys.stderr))
@@ -195,4 +213,6 @@ def run(a) -> int:
         plot(values, out, a.plot, case)
         out['plot'] = a.plot
     print(json.dumps({'case': case, **out}) if a.json else text(out, case))
+    if a.plot and not a.json:
+        print(f'figure: {a.plot}')
     return 0

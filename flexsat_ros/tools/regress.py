@@ -40,7 +40,6 @@ from .. import interface as m
 from .. import params
 from ..bag import BagError
 from ..bag import run as bag_run
-from ..nodes.qos import LOOP_QOS
 from ..signals import signals_deferred
 from .domains import environ
 from .processes import ProcessSet, claim_domain_id, ros_env
@@ -215,6 +214,7 @@ class _Driver:
         from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import JointState
 
+        from ..nodes.qos import LOOP_QOS
         self.ctl, self.meas, self.ref = ctl, meas, ref
         self.node = rclpy.create_node('flexsat_regress', context=ctx, enable_rosout=False,
                                       start_parameter_services=False)

@@ -285,6 +285,8 @@ def add_arguments(p) -> None:
 
 
 def run(a) -> int:
+    import rclpy  # noqa: F401  (a missing ROS install is found before any directory is made)
+
     from ..bag import run as bag_run
     from . import report
     a.plot = report.plot_path(a.plot)
