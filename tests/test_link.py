@@ -149,3 +149,20 @@ def test_ros_run_just_past_the_boundary_is_unstable_as_offline():
     envelope = mg.envelope_of(A1)
     assert not mg.judge(e_ros, envelope) and not mg.judge(e_sim, envelope)
     assert mg.judge(simulate(dict(A1, torque_delay=0.98 * delay / 1.02, duration=mg.SIM_WINDOW)).e, envelope)
+
+
+def test_realtime_run_missing_its_deadlines_ends_unhealthy_with_the_numbers(tmp_path):
+    """Realtime A2 through a link that delays every torque by two periods: every torque misses its
+    deadline however fast the machine, so the plant ends the run unhealthy, saying how many it missed
+    against realtime_miss_limit (exit 1 from `flexsat sil`)."""
+    from flexsat_ros.tools.sil import run_sil
+    values = dict(A2, duration=1.0, clock_mode='realtime', link_mode='realtime', link_delay=0.02)
+    status = run_sil(values, str(tmp_path / 'bag'), record=False, progress=None, log_dir=str(tmp_path),
+                     link=True)
+    K = num_samples(values)
+    assert status['cycles'] == K and status['done'] is True, status
+    assert status['missed_deadlines'] > values['realtime_miss_limit'] * K, status
+    assert status['healthy'] is False
+    reason = (f'missed {status["missed_deadlines"]} of {K} deadlines '
+              f'({100 * status["missed_deadlines"] / K:.1f} % > realtime_miss_limit 5 %)')
+    assert f'plant: {reason}' in status['reasons'], status['reasons']

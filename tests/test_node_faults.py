@@ -275,8 +275,10 @@ def test_realtime_mode(procs, ros, tmp_path):
                   rate_hz=100.0)
     K, ns = num_samples(values), '/rt'
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
-    run = loop.fly(values, 'plant', 'realtime_freeze_gc:=true', "realtime_cpus:='0'", timeout=40.0,
-                   all_torques=False)
+    # realtime_miss_limit 1: how many deadlines a loaded machine misses is printed, not judged
+    # (test_link.py has the run judged on them).
+    run = loop.fly(values, 'plant', 'realtime_freeze_gc:=true', "realtime_cpus:='0'", 'realtime_miss_limit:=1.0',
+                   timeout=40.0, all_torques=False)
     status = run['status']
     # The options asked for are applied and said so (pinning to CPU 0 is allowed for any process).
     assert status['realtime_options'] == ('garbage collection frozen and disabled for the run; '

@@ -78,6 +78,12 @@ def test_resolve_precedence(tmp_path):
     assert v['sigma'] == params.defaults()['sigma']
 
 
+def test_readme_parameter_table_is_the_tables():
+    """README's Parameters list is params.markdown_table(), row for row (regenerate it when the table changes)."""
+    readme = (Path(__file__).resolve().parents[1] / 'README.md').read_text()
+    assert params.markdown_table().strip() in readme
+
+
 def test_markdown_table_lists_every_parameter():
     rows = params.markdown_table().splitlines()
     assert len(rows) == 2 + len(TABLE)

@@ -388,6 +388,11 @@ class PlantNode(Node):
     def _finish(self):
         self._publish_clock(self.model.t_ns)
         self._publish_truth(self.model.t_ns, self.model.X, self.u_applied)
+        missed, cycles = self.counts['missed_deadlines'], self.counts['cycles']
+        limit = self.values['realtime_miss_limit']
+        if self.mode == 'realtime' and cycles and missed > limit * cycles:
+            self._error(f'missed {missed} of {cycles} deadlines ({100 * missed / cycles:.1f} % > '
+                        f'realtime_miss_limit {100 * limit:g} %)')
         self.done = True
         self.publish_status()
         self.get_logger().info(summary('run complete', self.status()))
