@@ -13,8 +13,8 @@ The run is case A2 (its low initial gain tolerates the held torques of an outage
 A fault is survived when the loop nodes are running at the end, the plant completed every cycle with a
 finite state, and each rejected input was counted on /diagnostics. A run or bag is mislabelled when its
 label disagrees with what was done to it: the plant must call the run unhealthy exactly when an outage
-happened, a bag whose recorder was killed must read as partial (`flexsat report --json`), and the
-truth in the bags must be finite. One JSON line, and the bench/results.md section.
+happened or an attack put another node's publishers on the loop, a bag whose recorder was killed must
+read as partial (`flexsat report --json`), and the truth in the bags must be finite. One JSON line, and the bench/results.md section.
 """
 from __future__ import annotations
 
@@ -46,7 +46,8 @@ class Chaos:
         self.procs, self.watch, self.args, self.work = procs, watch, args, work
         self.nodes = {}
         self.bags: list[tuple[str, bool]] = []       # (bag dir, whether its recorder was killed)
-        self.attacker = Attacker(watch.node)
+        self._watch = watch
+        self.attacker = None             # its publishers from the first attack on: another node on the loop
         from rclpy.parameter_client import AsyncParameterClient
         self.clients = {n: AsyncParameterClient(watch.node, n) for n in interface.LOOP_NODES}
         self.injected = self.rejected_params = 0
@@ -67,6 +68,7 @@ class Chaos:
     def fire(self, kind: str, t_ns: int, T_ns: int) -> None:
         self.injected += 1
         if kind == 'attack':
+            self.attacker = self.attacker or Attacker(self._watch.node)
             self.attacker.fire(t_ns, T_ns)
         elif kind == 'extreme':
             self._extreme()
@@ -147,8 +149,9 @@ def _bag_report(bag: str) -> dict:
 
 def _judge(plan, chaos: Chaos, final: dict, alive: bool, counted: dict, wall: float) -> dict:
     healthy = final.get('healthy')
-    mislabelled = int(chaos.outage and healthy is not False) + int(
-        not chaos.outage and not chaos.maybe_outage and healthy is not True)
+    untrusted = chaos.outage or chaos.attacker is not None      # an outage, or another node on the loop
+    mislabelled = int(untrusted and healthy is not False) + int(
+        not untrusted and not chaos.maybe_outage and healthy is not True)
     bags, lost = [], {}
     for bag, killed in chaos.bags:
         rep = _bag_report(bag)
@@ -162,7 +165,7 @@ def _judge(plan, chaos: Chaos, final: dict, alive: bool, counted: dict, wall: fl
     attacks = sum(1 for _, k in plan if k == 'attack')
     return {'events': [k for _, k in plan], 'faults_injected': chaos.injected,
             'faults_survived': chaos.injected if survived else 0,
-            'messages_injected': chaos.attacker.sent, 'rejected_counted': counted,
+            'messages_injected': chaos.attacker.sent if chaos.attacker else 0, 'rejected_counted': counted,
             'extreme_parameters_rejected': f'{chaos.rejected_params} of {len(EXTREME_PARAMETERS) * sum(1 for _, k in plan if k == "extreme")}',
             'attacks': attacks, 'outage': chaos.outage, 'plant_healthy': final.get('healthy'),
             'plant_reasons': final.get('reasons'), 'cycles': final.get('cycles'), 'bags': bags,

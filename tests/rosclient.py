@@ -361,8 +361,9 @@ class Loop:
                                                         ns=self.ns), name=name)
 
     def fly(self, values: dict, name: str = 'plant', *assignments: str, timeout: float | None = None,
-            all_torques: bool = True) -> dict:
-        """One plant run to its end: the collected streams and the plant's final status.
+            all_torques: bool = True, exit_status: int = 0) -> dict:
+        """One plant run to its end (the plant exiting with ``exit_status``): the collected streams and
+        the plant's final status.
 
         Waits until we hold the truth of every sample and (``all_torques``) a torque for each.
         """
@@ -371,7 +372,7 @@ class Loop:
         plant = self.start_plant(values, name, *assignments)
         rc = wait_exit(plant, timeout or 30.0 + 0.02 * K)
         wall = time.monotonic() - t0
-        assert rc == 0, plant.output()[-3000:]
+        assert rc == exit_status, plant.output()[-3000:]
         status = node_status(self.ros, self.diag, 'plant', self.ns)
         # The plant waits for its last messages to be acknowledged before it exits, so they are here;
         # the wait only covers our executor not having run the callbacks yet.

@@ -118,7 +118,8 @@ def test_parameters_not_read_back_do_not_reach_the_loop(name):
     """So a campaign refusing to disperse them hides nothing (AVSLab/basilisk#1164)."""
     p = params.BY_NAME[name]
     changed = {'str': lambda: next((c for c in p.choices if c != p.default), 'other'), 'int': lambda: p.default + 1,
-               'float': lambda: p.default + 1.0, 'bool': lambda: not p.default}[p.kind]()
+               'float': lambda: min(p.default + 1.0, p.high if p.high is not None else math.inf),
+               'bool': lambda: not p.default}[p.kind]()
     a, b = simulate(base(0.2)), simulate(base(0.2, **{name: params.check(name, changed)}))
     assert np.array_equal(a.X, b.X) and np.array_equal(a.u, b.u)
     assert math.isfinite(a.u[-1])

@@ -17,6 +17,7 @@ from flexsat_ros.model.config import period_ns
 from flexsat_ros.nodes import checks
 from flexsat_ros.tools.hostile import EXTREME_PARAMETERS, Attacker, malformed
 from nominal import num_samples
+from recorded import LOOP, recorded  # noqa: F401  (fixture)
 from rosclient import (COLLECT_QOS, Loop, compare_with_simulate, node_status, ros, topic,  # noqa: F401
                        wait_exit, write_params)
 
@@ -71,17 +72,18 @@ def test_measurement_check_holds_jointstate_to_its_definition():
 
 def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
     """Every malformed message is rejected at the node it reaches and counted by reason; none reaches a
-    model: the run equals simulate() to round-off, healthy, every node still running."""
+    model: the run equals simulate() to round-off, every node still running. The rogue's publishers are
+    another node on the run's loop topics: each node that hears them names it, and the run is unhealthy."""
     ns = '/rogue'
     values = dict(A1, duration=1.0, torque_timeout=30.0)
     T = period_ns(values['rate_hz'])
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
     rogue = Rogue(ros, ns, T, at={10, 40, 70})
-    run = loop.fly(values)
+    run = loop.fly(values, exit_status=1)
     dev = compare_with_simulate(run, values, label='under rogue messages', faults_ok=True, ours=rogue.sent)
     assert rogue.fired == {10, 40, 70}
     plant = run['status']
-    assert plant['healthy'] is True and plant['timeouts'] == 0, plant
+    assert plant['timeouts'] == 0, plant
     # At the controller, per firing: every malformed measurement and reference, by its reason (joint 3, shape
     # 3, nonfinite 4, frame 1, stale 1); the run start without id at least once.
     want_ctl = collections.Counter()
@@ -91,15 +93,24 @@ def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
     want_ctl['fault.run'] = 1
     assert want_ctl == {'fault.joint': 9, 'fault.shape': 9, 'fault.nonfinite': 12, 'fault.frame': 3,
                         'fault.stale': 3, 'fault.run': 1}
+    me = ros.node.get_fully_qualified_name()
+
+    def names_rogue_on(*topics):
+        want = [f'{topic(t.name, ns)} has publishers of 2 nodes: ' for t in topics]
+        return lambda st: all(w in st.get('reasons', '') for w in want) and me in st['reasons']
+    assert names_rogue_on(m.TORQUE)(plant), plant
     ctl = node_status(ros, loop.diag, 'controller', ns,
-                      until=lambda st: all(st.get(k, 0) >= n for k, n in want_ctl.items()))
+                      until=lambda st: all(st.get(k, 0) >= n for k, n in want_ctl.items())
+                      and names_rogue_on(m.MEASUREMENT, m.REFERENCE, m.RUN)(st))
     ref = node_status(ros, loop.diag, 'reference', ns,
-                      until=lambda st: st.get('fault.stale', 0) >= 3 and st.get('fault.run', 0) >= 1)
-    assert ctl['healthy'] is True, ctl
+                      until=lambda st: st.get('fault.stale', 0) >= 3 and st.get('fault.run', 0) >= 1
+                      and names_rogue_on(m.CLOCK, m.RUN)(st))
+    assert plant['healthy'] is ctl['healthy'] is ref['healthy'] is False
     assert loop.controller.running and loop.reference.running
     print(f'\nrogue: controller rejected {sum(v for k, v in ctl.items() if k.startswith("fault."))}, '
           f'reference {sum(v for k, v in ref.items() if k.startswith("fault."))}; plant counted '
-          f'{ {k: v for k, v in plant.items() if k.startswith("fault.")} }; max deviation {max(dev.values()):.1e}')
+          f'{ {k: v for k, v in plant.items() if k.startswith("fault.")} }; max deviation {max(dev.values()):.1e}; '
+          f'plant: {plant["reasons"]}')
 
 
 def test_extreme_parameters_are_rejected_live(procs, ros, tmp_path):
@@ -156,3 +167,22 @@ def test_sigint_in_the_middle_of_the_loop_is_clean(procs, ros, tmp_path, node):
                'reference': 'reference stopped: published='}[node]
     assert summary in out, out[-3000:]
     assert rc == 0, out[-3000:]
+
+
+def test_a_bag_replayed_on_a_live_run_is_named_and_the_run_unhealthy(recorded, procs, ros, tmp_path):
+    """`flexsat replay BAG --loop` on the domain of a live lockstep run, the most ordinary way foreign
+    traffic reaches a bench: the plant and the controller name the replay node on the loop topics they
+    hear, and the run ends unhealthy (exit 1) whatever the replayed torques did to it."""
+    rp = procs.start_node('flexsat', ['replay', str(recorded.bag), '--loop', '--topics', *LOOP], name='replay')
+    assert rp.wait_for_output('replaying', 30), rp.output()
+    values = dict(A1, duration=2.0)
+    loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values))
+    run = loop.fly(values, exit_status=1, all_torques=False)
+    plant = run['status']
+    assert plant['healthy'] is False
+    assert f'/{m.TORQUE.name} has publishers of 2 nodes: ' in plant['reasons'] and '/replay' in plant['reasons'], \
+        plant['reasons']
+    ctl = node_status(ros, loop.diag, 'controller',
+                      until=lambda st: f'/{m.MEASUREMENT.name} has publishers of 2 nodes: ' in st.get('reasons', ''))
+    assert '/replay' in ctl['reasons'] and ctl['healthy'] is False
+    print(f'\nreplay on a live run: plant: {plant["reasons"]}')

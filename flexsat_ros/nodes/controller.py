@@ -28,6 +28,7 @@ from ..model.config import law_config
 from . import checks, parameters
 from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, summary
 from .faults import Faults
+from .peers import PeerWatch
 from .qos import LATCHED_QOS, LOOP_QOS
 from .spin import run_node
 
@@ -45,9 +46,13 @@ class ControllerNode(Node):
         self.pub_torque = self.create_publisher(WrenchStamped, m.TORQUE.name, LOOP_QOS)
         self.pub_state = self.create_publisher(JointState, m.CONTROLLER_STATE.name, LOOP_QOS)
         self.status_pub = StatusPublisher(self, m.status_name('controller', self.get_namespace()))
-        self.create_subscription(JointState, m.MEASUREMENT.name, self._on_measurement, LOOP_QOS)
-        self.create_subscription(Vector3Stamped, m.REFERENCE.name, self._on_reference, LOOP_QOS)
-        self.create_subscription(Header, m.RUN.name, self._on_run, LATCHED_QOS)
+        self.peers = PeerWatch(self, then=self.publish_status)
+        self.create_subscription(JointState, m.MEASUREMENT.name, self._on_measurement, LOOP_QOS,
+                                 event_callbacks=self.peers.callbacks(m.MEASUREMENT.name))
+        self.create_subscription(Vector3Stamped, m.REFERENCE.name, self._on_reference, LOOP_QOS,
+                                 event_callbacks=self.peers.callbacks(m.REFERENCE.name))
+        self.create_subscription(Header, m.RUN.name, self._on_run, LATCHED_QOS,
+                                 event_callbacks=self.peers.callbacks(m.RUN.name))
         self.create_service(Trigger, '~/reset_estimates', self._on_reset)
         self.create_timer(STATUS_PERIOD, self.publish_status, clock=WALL_CLOCK)
 
@@ -160,8 +165,9 @@ class ControllerNode(Node):
             self.get_logger().info(f'{name} set to {value} (from the next sample)')
 
     def publish_status(self, message: str = 'running'):
+        self.peers.check(final=message == 'stopped')
         values = dict(self.counts, ky_hat=self.law.ky_hat, runs=self.run.runs, run_id=self.run.run_id)
-        self.status_pub.report(self._t_now, message, values, self.faults, self.errors)
+        self.status_pub.report(self._t_now, message, values, self.faults, self.errors + self.peers.reasons)
 
     def on_exit(self, interrupted: bool = False):
         self.publish_status('stopped')

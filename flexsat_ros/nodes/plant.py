@@ -50,6 +50,7 @@ from ..model.loop import PlantModel, bin_arrivals
 from . import checks, parameters
 from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, level_of, summary
 from .faults import Faults
+from .peers import PeerWatch
 from .qos import LATCHED_QOS, LOOP_QOS
 from .realtime import DeadlineWatch, Latency, Ticker, apply_options, calibrate, gc_collections
 from .spin import run_node
@@ -80,7 +81,10 @@ class PlantNode(Node):
         self.pub_clock = self.create_publisher(Clock, m.CLOCK.name, LOOP_QOS)
         self.pub_run = self.create_publisher(Header, m.RUN.name, LATCHED_QOS)
         self.status_pub = StatusPublisher(self, m.status_name('plant', self.get_namespace()))
-        self.create_subscription(WrenchStamped, m.TORQUE.name, self._on_torque, LOOP_QOS)
+        self.peers = PeerWatch(self, then=lambda: self.errors.extend(
+            r for r in self.peers.reasons if r not in self.errors))
+        self.create_subscription(WrenchStamped, m.TORQUE.name, self._on_torque, LOOP_QOS,
+                                 event_callbacks=self.peers.callbacks(m.TORQUE.name))
         self.create_service(Trigger, '~/start', self._on_start)
 
         self._meas = JointState(name=[m.MEASUREMENT_JOINT], position=[0.0], velocity=[0.0])
@@ -388,6 +392,7 @@ class PlantNode(Node):
     def _finish(self):
         self._publish_clock(self.model.t_ns)
         self._publish_truth(self.model.t_ns, self.model.X, self.u_applied)
+        self.peers.check(final=True)
         missed, cycles = self.counts['missed_deadlines'], self.counts['cycles']
         limit = self.values['realtime_miss_limit']
         if self.mode == 'realtime' and cycles and missed > limit * cycles:
@@ -445,6 +450,7 @@ class PlantNode(Node):
             self._publish_status(message, final)
 
     def _publish_status(self, message: str | None, final: bool):
+        self.peers.check(final=final)
         if message is None:
             message = 'done' if self.done else ('running' if self.started else 'waiting')
         values = self.status(final)

@@ -27,6 +27,7 @@ from ..model.reference import CommandGenerator
 from . import checks, parameters
 from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, summary
 from .faults import Faults
+from .peers import PeerWatch
 from .qos import LATCHED_QOS, LOOP_QOS
 from .spin import run_node
 
@@ -40,8 +41,11 @@ class ReferenceNode(Node):
         self.add_post_set_parameters_callback(self._on_params)
         self.pub = self.create_publisher(Vector3Stamped, m.REFERENCE.name, LOOP_QOS)
         self.status_pub = StatusPublisher(self, m.status_name('reference', self.get_namespace()))
-        self.create_subscription(Clock, m.CLOCK.name, self._on_clock, LOOP_QOS)
-        self.create_subscription(Header, m.RUN.name, self._on_run, LATCHED_QOS)
+        self.peers = PeerWatch(self, then=self.publish_status)
+        self.create_subscription(Clock, m.CLOCK.name, self._on_clock, LOOP_QOS,
+                                 event_callbacks=self.peers.callbacks(m.CLOCK.name))
+        self.create_subscription(Header, m.RUN.name, self._on_run, LATCHED_QOS,
+                                 event_callbacks=self.peers.callbacks(m.RUN.name))
         self.create_timer(STATUS_PERIOD, self.publish_status, clock=WALL_CLOCK)
         self._msg = Vector3Stamped()
         self._msg.header.frame_id = m.ORBIT_FRAME
@@ -112,8 +116,9 @@ class ReferenceNode(Node):
             self.get_logger().info(f'{name} set to {value} (from t = {self.gen.t_ns * 1e-9:.3f} s)')
 
     def publish_status(self, message: str = 'running'):
+        self.peers.check(final=message == 'stopped')
         values = dict(self.counts, runs=self.run.runs, run_id=self.run.run_id)
-        self.status_pub.report(self._last_tick or 0, message, values, self.faults)
+        self.status_pub.report(self._last_tick or 0, message, values, self.faults, self.peers.reasons)
 
     def on_exit(self, interrupted: bool = False):
         self.publish_status('stopped')
