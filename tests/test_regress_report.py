@@ -17,7 +17,7 @@ import pytest
 
 from flexsat_ros import interface as m
 from flexsat_ros import params
-from flexsat_ros.bag import BagError, BagWriter, read_bag
+from flexsat_ros.bag import BagError, BagWriter, bag_info, read_bag
 from flexsat_ros.bag import run as bag_run
 from flexsat_ros.tools import cli
 from rosclient import ros  # noqa: F401  (fixture)
@@ -152,6 +152,30 @@ def test_report_errors(recorded, tmp_path, capsys):
     assert cli.main(['report', str(only_clock)]) == 2
     err = capsys.readouterr().err
     assert 'no flexsat/truth topic in the bag (has: /clock)' in err and len(err.splitlines()) == 1
+
+
+def test_a_bag_without_loss_counts_is_healthy_of_unknown_completeness(recorded, tmp_path, capsys):
+    """A bag as another recorder writes it (`ros2 bag record -s mcap -a`: every message, no flexsat loss
+    counts or verdict): the run reads back equal and healthy (its nodes' /diagnostics say so); whether
+    the recording lost anything is unknown, not a reason to call the run unhealthy."""
+    other = tmp_path / 'other_recorder'
+    info = bag_info(recorded.bag)
+    with BagWriter(other) as w:
+        for name, t in info.topics.items():
+            w.add_topic(name, t.type_name)
+        for msg in read_bag(recorded.bag):
+            w.write(msg.topic, msg.data, msg.log_time_ns, msg.publish_time_ns)
+    assert cli.main(['report', str(other), '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out['complete'] == 'unknown' and out['healthy'] is True and not out['partial'], out
+    assert any('completeness of the topics unknown' in r for r in out['reasons'])
+    assert cli.main(['report', str(recorded.bag), '--json']) == 0
+    ours = json.loads(capsys.readouterr().out)
+    assert ours['complete'] is True and ours['healthy'] is True
+    for key in ('max_abs_torque', 'max_abs_tip_deflection', 'final_pitch', 'ky_hat_final'):
+        assert out[key] == ours[key], key
+    assert cli.main(['report', str(other)]) == 0
+    assert 'completeness unknown, healthy' in capsys.readouterr().out
 
 
 # --- runs the live controller changed, and runs cut short -------------------------------------------

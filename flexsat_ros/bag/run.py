@@ -219,9 +219,10 @@ def verdict(s: Streams, *, last_s: float, values: dict, run_params_found: bool) 
     """Whether the bag holds the whole run, losslessly, of a plant that ended well.
 
     partial: a file unfinished, the recorder's own verdict partial, no final plant status saying done,
-    or the recording ends (last sample at ``last_s``) before the run's duration. complete: not partial and no topic lost a message.
-    healthy: complete and no loop node's last status unhealthy (level ERROR). ``reasons`` says why not,
-    one line each.
+    or the recording ends (last sample at ``last_s``) before the run's duration. complete: not partial
+    and no topic lost a message; 'unknown' when the bag has no loss counts (another recorder's, e.g.
+    `ros2 bag record`). healthy, a fact of the run rather than of the recording: not partial and no loop
+    node's last status unhealthy (level ERROR). ``reasons`` says why not, one line each.
     """
     reasons: list[str] = []
     partial = False
@@ -251,7 +252,7 @@ def verdict(s: Streams, *, last_s: float, values: dict, run_params_found: bool) 
                 for t, v in sorted(lossy.items())]
     if not loss:
         reasons.append('no loss counts in the bag: completeness of the topics unknown')
-    complete = not partial and not lossy and bool(loss)
+    complete = False if partial or lossy else (True if loss else 'unknown')
     # Healthy: every loop node's last status says so (WARN, faults counted and rejected, is healthy).
     ns, unhealthy = namespace_of(s), []
     for node in m.LOOP_NODES:
@@ -259,5 +260,5 @@ def verdict(s: Streams, *, last_s: float, values: dict, run_params_found: bool) 
         if st is not None and (st.get('healthy') is False or st.get('level', 0) >= 2):
             unhealthy.append(f'{node}: {st.get("reasons") or st.get("message")}')
     reasons += unhealthy
-    return {'complete': complete, 'healthy': complete and plant is not None and not unhealthy,
+    return {'complete': complete, 'healthy': not partial and not unhealthy,
             'partial': partial, 'reasons': reasons, 'loss': loss, 'plant_status': plant}

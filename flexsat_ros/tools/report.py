@@ -225,7 +225,8 @@ def run(a) -> int:
                               'complete', 'healthy', 'partial', 'reasons', 'loss')},
                           **({'plot': a.out} if a.out else {})}))
         return 0
-    state = 'complete' if v['complete'] else ('partial' if v['partial'] else 'incomplete')
+    state = {True: 'complete', 'unknown': 'completeness unknown'}.get(v['complete']) or \
+        ('partial' if v['partial'] else 'incomplete')
     print(f'flexsat report: {a.bag}: case {case}, N = {rec.num_modes}, {values["rate_hz"]:g} Hz, '
           f'{m["final_time"]:g} s, {state}{", healthy" if v["healthy"] else ""}'
           + ('' if rec.run_params_found else ' (no run parameters in the bag: defaults assumed)'))
