@@ -5,6 +5,7 @@ One set of node processes serves the module (started together, so their start-up
     /gain/controller                  driven sample by sample by the test playing plant and reference
     /slew/reference                   driven by /slew/clock ticks from the test
 """
+import time
 from pathlib import Path
 
 import numpy as np
@@ -251,11 +252,9 @@ def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
             msg_meas = JointState(name=[m.MEASUREMENT_JOINT], position=[float(psi[k])],
                                   velocity=[float(psi_dot[k])])
             m.set_stamp(msg_meas.header.stamp, t)
-            pub_ref.publish(msg_ref)
-            pub_meas.publish(msg_meas)
             expected = law.update(t, psi[k], psi_dot[k], v)
-            u = torque.wait_stamp(t, 10.0).wrench.torque.z
-            st = state.wait_stamp(t, 10.0)
+            u = answered(lambda: (pub_ref.publish(msg_ref), pub_meas.publish(msg_meas)), torque, t).wrench.torque.z
+            st = state.wait_stamp(t)
             deviations.append(abs(u - expected.u) / max(abs(expected.u), 1e-300))
             # the node's AdaptiveLaw on the same float64 inputs and gains: the same numbers, bit for bit
             assert u == expected.u, k
@@ -279,6 +278,18 @@ def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
 
 
 # --- a target change producing a new slew ----------------------------------------------------------
+def answered(send, inbox, t_ns: int, timeout: float = 30.0):
+    """``send()`` until ``inbox`` holds a message stamped ``t_ns``, as the plant resends a sample: the node
+    answers a repeated input again, and an input can be lost while its side of the match completes."""
+    deadline = time.monotonic() + timeout
+    while True:
+        send()
+        try:
+            return inbox.wait_stamp(t_ns, 1.0)
+        except AssertionError:
+            assert time.monotonic() < deadline, f'no answer stamped {t_ns} ns in {timeout:g} s'
+
+
 def test_target_change_starts_a_new_slew(ros, nodes):
     """We tick /slew/clock every 50 ms of sim time; after the tick at 3 s we set target_pitch. The
     reference publishes one sample ahead, so the change starts from the last published sample t_c
@@ -300,9 +311,8 @@ def test_target_change_starts_a_new_slew(ros, nodes):
             t = k * dt
             msg = Clock()
             m.set_stamp(msg.clock, t)
-            clock.publish(msg)
             ahead = t if k == 0 else t + dt          # the sample published on this tick
-            refs.wait_stamp(ahead, 10.0)
+            answered(lambda: clock.publish(msg), refs, ahead)
             if k == change_after:
                 result = ros.set('slew/reference', 'target_pitch', new_target)
                 assert result.successful, result.reason
