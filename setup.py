@@ -19,7 +19,7 @@ setup(
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
     ],
     python_requires='>=3.10',
-    install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'mcap', 'zstandard', 'hdrhistogram',
+    install_requires=['setuptools', 'numpy', 'scipy', 'numba', 'pyyaml', 'mcap', 'zstandard', 'hdrhistogram',
                       'pyarrow', 'tqdm', 'matplotlib'],   # pyarrow, tqdm, matplotlib: flexsat campaign
     extras_require={
         'plot': ['matplotlib'],

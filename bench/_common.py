@@ -22,7 +22,10 @@ RESULTS = BENCH_DIR / 'results.md'
 if str(REPO) not in sys.path:  # run from a checkout without an install
     sys.path.insert(0, str(REPO))
 
-PACKAGES = ('rclpy', 'ros-fastrtps', 'ros-rmw-fastrtps-cpp', 'numpy', 'scipy', 'mcap')
+PACKAGES = ('rclpy', 'ros-fastrtps', 'ros-rmw-fastrtps-cpp', 'numpy', 'scipy', 'numba', 'mcap')
+# The code before the one engine (issue 16: numpy single run, numpy batch): the pinned baseline the speed
+# ratios are taken against, flown in the same command so the machine's speed cancels.
+BASELINE = 'e47c204'
 
 
 # --------------------------------------------------------------------------------------------- machine
@@ -152,6 +155,29 @@ class CpuMeter:
             out[name] = {'cpu_s': c1 - c0, 'ctx': (x1 - x0) if x0 is not None and x1 is not None else None,
                          'threads': {k: v - th0.get(k, 0.0) for k, v in th1.items() if v - th0.get(k, 0.0) > 0}}
         return out
+
+
+# --------------------------------------------------------------------------------------------- baseline
+
+def baseline_tree(dest: str, commit: str = BASELINE) -> Path:
+    """flexsat_ros and config/ at ``commit`` (git archive of this repository) under ``dest``."""
+    out = Path(dest) / f'flexsat_ros-{commit}'
+    if not out.exists():
+        out.mkdir(parents=True)
+        archive = subprocess.run(['git', '-C', str(REPO), 'archive', commit, 'flexsat_ros', 'config'],
+                                 capture_output=True, check=True, timeout=60).stdout
+        subprocess.run(['tar', '-x', '-C', str(out)], input=archive, check=True, timeout=60)
+    return out
+
+
+def run_baseline(tree: Path, code: str, timeout: float = 1800.0) -> dict:
+    """Run ``code`` (Python printing one JSON line last) against the baseline tree; its JSON."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    out = subprocess.run([sys.executable, '-c', code], cwd=tree, env=env, capture_output=True, text=True,
+                         timeout=timeout)
+    if out.returncode:
+        raise RuntimeError(f'baseline {tree.name} failed: {out.stderr.strip().splitlines()[-1:]}')
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 # --------------------------------------------------------------------------------------------- figures

@@ -1,10 +1,13 @@
 #!/usr/bin/env python3
-"""Offline simulator: real-time factor of simulate() at N = 5, 20, 50, and the exponential integrator
-against scipy's LSODA on the same case at the same accuracy.
+"""Offline simulator: real-time factor of simulate() at N = 5, 20, 50 against the pinned baseline and
+Basilisk in the same command, and the exponential integrator against scipy's LSODA at the same accuracy.
 
 1. simulate(values) of case A1 (200 s at 100 Hz) with num_modes = N, repeated, in this process: wall time
-   (median), real-time factor = sim seconds / wall seconds, the set-up (PlantModel) time, and the cost
-   of N = 50 relative to N = 5.
+   (median, set-up included), real-time factor = sim seconds / wall seconds, the set-up (PlantModel) time,
+   and the cost of N = 50 relative to N = 5. The same for the pinned baseline (_common.BASELINE, the numpy
+   code before the one engine) in a subprocess of this command: speed-up = its wall / ours.
+   Basilisk anchor (bench/basilisk_hinged.py, if Basilisk is installed): hub + 2 hinged panels, RK4 at the
+   same rate and duration; ratio = its wall / ours at N = 5.
 2. Accuracy: the loop's torques u_k (piecewise constant over each period) are replayed open loop through
    (a) PlantIntegrator.advance (what the loop uses), (b) solve_ivp(LSODA) on the full rhs
    Spacecraft.rhs, one call per period with u_k held, at a ladder of tolerances, against (c) a tight
@@ -15,15 +18,19 @@ against scipy's LSODA on the same case at the same accuracy.
     python bench/sim_offline.py                # N = 5, 20, 50 x 5 repeats; LSODA on the first 10 s
     python bench/sim_offline.py --quick        # tiny case (the test)
 
-Targets: >= 500x real time at N = 5; N = 50 costs <= 10x N = 5. Prints a table, updates
-bench/results.md (unless --no-write) and ends with one JSON line.
+Targets: at N = 5 >= 10x the baseline and >= 10x Basilisk; N = 50 costs <= 10x N = 5; absolute (this
+2-core machine) >= 3000x real time at N = 5. Prints a table, updates bench/results.md (unless --no-write)
+and ends with one JSON line.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -35,10 +42,38 @@ from scipy.integrate import solve_ivp  # noqa: E402
 
 from flexsat_ros import params  # noqa: E402
 from flexsat_ros.model.config import plant_config  # noqa: E402
-from flexsat_ros.model.loop import PlantModel, simulate  # noqa: E402
+from flexsat_ros.model.loop import simulate  # noqa: E402
+from flexsat_ros.model.plant import PlantModel
 
-TARGET_RTF_N5 = 500.0
+TARGET_RTF_N5 = 3000.0
 TARGET_COST_N50_OVER_N5 = 10.0
+TARGET_SPEEDUP = 10.0           # over the baseline, and over Basilisk
+BASELINE_CODE = '''
+import json, statistics, time
+from flexsat_ros import params
+from flexsat_ros.model.loop import simulate
+out = {}
+for N in %(modes)r:
+    v = params.resolve(%(params_file)r, ['duration:=%(duration)r', f'num_modes:={N}'])
+    simulate(dict(v, duration=1.0))
+    walls = []
+    for _ in range(%(repeat)d):
+        t0 = time.perf_counter()
+        simulate(v)
+        walls.append(time.perf_counter() - t0)
+    out[N] = statistics.median(walls)
+print(json.dumps(out))
+'''
+
+
+def basilisk(duration: float, rate: float, repeat: int) -> dict | None:
+    """bench/basilisk_hinged.py's JSON, or None (with the reason printed) where Basilisk is missing."""
+    out = subprocess.run([sys.executable, str(c.BENCH_DIR / 'basilisk_hinged.py'), '--duration', str(duration),
+                          '--rate', str(rate), '--repeat', str(repeat)], capture_output=True, text=True, timeout=1800)
+    if out.returncode:
+        print(f'Basilisk anchor skipped: {out.stderr.strip().splitlines()[-1:] or out.returncode}', flush=True)
+        return None
+    return json.loads(out.stdout.strip().splitlines()[-1])
 LSODA_RTOLS = tuple(10.0 ** (-k / 2) for k in range(8, 23))   # 1e-4, 3.2e-5, ... 1e-11
 
 
@@ -144,6 +179,18 @@ def main(argv=None) -> int:
     n_lo, n_hi = min(Ns), max(Ns)
     cost = runs[n_hi]['wall_s'] / runs[n_lo]['wall_s']
     print(f'cost N = {n_hi} / N = {n_lo}: {cost:.2f}', flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        old = c.run_baseline(c.baseline_tree(tmp), BASELINE_CODE % {
+            'modes': Ns, 'params_file': str(Path(a.params_file).resolve()), 'duration': a.duration,
+            'repeat': a.repeat})
+    speedup = {N: old[str(N)] / r['wall_s'] for N, r in runs.items()}
+    print('baseline ' + c.BASELINE + ': ' + ', '.join(f'N = {N}: {old[str(N)] * 1e3:.0f} ms ({speedup[N]:.1f}x ours)'
+                                                     for N in Ns), flush=True)
+    bsk = basilisk(a.duration, base['rate_hz'], a.repeat)
+    bsk_ratio = bsk['wall_s'] / runs[n_lo]['wall_s'] if bsk else None
+    if bsk:
+        print(f"Basilisk {bsk['basilisk_version']} hub + 2 hinged panels, RK4: {bsk['wall_s'] * 1e3:.0f} ms "
+              f'= {bsk_ratio:.1f}x ours at N = {n_lo}', flush=True)
     print(f'accuracy vs Radau, first {a.horizon:g} s of the case, N = {n_lo}:', flush=True)
     acc = accuracy(dict(base, num_modes=n_lo), a.horizon, LSODA_RTOLS[:2] if a.quick else LSODA_RTOLS)
     mt = acc['lsoda_matched']
@@ -166,16 +213,29 @@ def main(argv=None) -> int:
            'lsoda_rtol': mt['rtol'] if mt else None, 'lsoda_err_psi': mt['err_psi'] if mt else None,
            'lsoda_err_tip': mt['err_tip'] if mt else None, 'lsoda_time_s': c.rnd(mt['time_s'], 3) if mt else None,
            'lsoda_over_ours_time': c.rnd(acc['lsoda_over_ours_time'], 1), 'horizon_s': a.horizon,
+           'baseline': c.BASELINE, **{f'baseline_ms_N{N}': c.rnd(old[str(N)] * 1e3, 1) for N in Ns},
+           **{f'speedup_N{N}': c.rnd(x, 2) for N, x in speedup.items()}, 'target_speedup': TARGET_SPEEDUP,
+           'met_speedup': speedup[n_lo] >= TARGET_SPEEDUP,
+           'basilisk_ms': c.rnd(bsk['wall_s'] * 1e3, 1) if bsk else None, 'basilisk_over_ours': c.rnd(bsk_ratio, 2),
+           'met_basilisk': (bsk_ratio >= TARGET_SPEEDUP) if bsk else None,
            'load_avg_end': c.load_avg()}
-    fig['met'] = bool(fig['met_rtf_N5']) and fig['met_cost_ratio']
+    fig['met'] = (bool(fig['met_rtf_N5']) and fig['met_cost_ratio'] and fig['met_speedup']
+                  and fig['met_basilisk'] is not False)
     if not a.no_write:
-        rows = [[N, r['wall_s'] * 1e3, r['us_per_step'], r['rtf'], r['rtf_best'], r['setup_ms']] for N, r in runs.items()]
+        rows = [[N, r['wall_s'] * 1e3, r['us_per_step'], r['rtf'], r['rtf_best'], r['setup_ms'], old[str(N)] * 1e3,
+                 speedup[N]] for N, r in runs.items()]
         lad = [[f"{x['rtol']:.1e}", f"{x['err_psi']:.2e}", f"{x['err_tip']:.2e}", x['time_s']] for x in acc['lsoda_ladder']]
         body = (f"simulate() of {fig['case']}, {a.duration:g} s at {base['rate_hz']:g} Hz, median of {a.repeat} in one "
                 'process (best in brackets):\n\n'
-                + c.table(['N', 'wall ms', 'µs/step', 'real-time factor', 'best RTF', 'set-up ms'], rows)
-                + f"\n\nCost N = {n_hi} / N = {n_lo}: {cost:.2f} (target <= {TARGET_COST_N50_OVER_N5:g}); RTF at "
-                f"N = 5 target >= {TARGET_RTF_N5:g}: " + ('met' if fig['met'] else 'not met') + '.\n\n'
+                + c.table(['N', 'wall ms', 'µs/step', 'real-time factor', 'best RTF', 'set-up ms',
+                           f'baseline {c.BASELINE} ms', 'speed-up'], rows)
+                + f"\n\nCost N = {n_hi} / N = {n_lo}: {cost:.2f} (target <= {TARGET_COST_N50_OVER_N5:g}); speed-up "
+                f"over the baseline at N = {n_lo}: {speedup[n_lo]:.1f}x (target >= {TARGET_SPEEDUP:g}); "
+                + (f"Basilisk {bsk['basilisk_version']} (hub + 2 hinged panels, RK4, {bsk['torque']}): "
+                   f"{bsk['wall_s'] * 1e3:.0f} ms = {bsk_ratio:.1f}x ours (target >= {TARGET_SPEEDUP:g}); "
+                   if bsk else 'Basilisk not installed (pip install bsk): no anchor; ')
+                + f"RTF at N = 5 target >= {TARGET_RTF_N5:g}. All targets: " + ('met' if fig['met'] else 'not met')
+                + '.\n\n'
                 f"Accuracy, first {a.horizon:g} s ({acc['periods']} periods, N = {n_lo}), torques of the loop held per "
                 f"period, against Radau (rtol 1e-11, atol 1e-13): ours (PlantIntegrator) err psi "
                 f"{acc['ours_err_psi']:.2e} rad, tip {acc['ours_err_tip']:.2e} m in {acc['ours_time_s'] * 1e3:.1f} ms. "

@@ -45,8 +45,22 @@ def _default_signal_dispositions() -> None:
             signal.signal(sig, signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL)
 
 
+def _compile_kernels() -> None:
+    """The model's kernels compiled (or loaded from numba's cache, model/jit.py) once, before xdist's
+    workers and any node start: on a fresh clone no node then compiles during its first samples."""
+    from flexsat_ros import params
+    from flexsat_ros.model.config import plant_config
+    from flexsat_ros.model.loop import simulate
+    from flexsat_ros.model.plant import PlantModel
+    values = params.resolve(None, ['duration:=0.02'])
+    simulate(values)
+    PlantModel(plant_config(values)).update_binned(0, [0.0, 1.0])
+
+
 def pytest_configure(config):
     _default_signal_dispositions()
+    if not hasattr(config, 'workerinput'):
+        _compile_kernels()
     config.addinivalue_line('markers', 'ros: talks DDS or starts ROS 2 nodes (isolated domain)')
     config.addinivalue_line('markers', 'slow: takes more than a few seconds')
     lease = claim_domain_id()

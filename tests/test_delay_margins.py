@@ -9,7 +9,7 @@ import pytest
 from flexsat_ros import params
 from flexsat_ros.model import margins as mg
 from flexsat_ros.model.config import period_ns, plant_config
-from flexsat_ros.model.loop import PlantModel
+from flexsat_ros.model.plant import PlantModel
 from flexsat_ros.model.network import Impairment, LockstepLink
 from flexsat_ros.tools import cli, margins
 

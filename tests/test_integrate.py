@@ -245,7 +245,7 @@ def test_realtime_period_with_an_arrival_matches_radau():
     """update_binned (realtime): a period without an arrival is update() to the bit; one with a torque
     change after 3 of 10 bins integrates the two intervals, as Radau does with each torque held."""
     from flexsat_ros.model.config import plant_config
-    from flexsat_ros.model.loop import PlantModel
+    from flexsat_ros.model.plant import PlantModel
     values = dict(DEFAULTS, disturbance_enabled=False)
     a, b = PlantModel(plant_config(values)), PlantModel(plant_config(values))
     a.X = b.X = excited_state(a.N)

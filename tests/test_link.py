@@ -19,7 +19,8 @@ from flexsat_ros import params
 from flexsat_ros.model import config
 from flexsat_ros.model.adaptive import AdaptiveLaw
 from flexsat_ros.model.config import period_ns, plant_config
-from flexsat_ros.model.loop import PlantModel, simulate
+from flexsat_ros.model.loop import simulate
+from flexsat_ros.model.plant import PlantModel
 from flexsat_ros.model.reference import CommandGenerator
 from nominal import num_samples
 from flexsat_ros.model.network import Impairment, LockstepLink

@@ -18,7 +18,8 @@ from std_srvs.srv import Trigger
 from flexsat_ros import interface as m
 from flexsat_ros import params
 from flexsat_ros.model.config import period_ns, plant_config
-from flexsat_ros.model.loop import PlantModel, simulate
+from flexsat_ros.model.loop import simulate
+from flexsat_ros.model.plant import PlantModel
 from nominal import num_samples
 from rosclient import (Loop, Responder, compare_with_simulate, diagnostics_inbox,  # noqa: F401
                        node_args, node_status, rel_dev, ros, topic, truth_arrays, wait_exit, write_params)

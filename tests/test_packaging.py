@@ -116,7 +116,7 @@ def test_launch_plan_is_the_sil_node_set(tmp_path, monkeypatch):
 # import name -> (package.xml key, PyPI distribution) of every third-party module the package imports;
 # None for the PyPI name of a ROS package (from the ROS install, or the ros-jazzy-* wheels).
 THIRD_PARTY = {'numpy': ('python3-numpy', 'numpy'), 'scipy': ('python3-scipy', 'scipy'),
-               'yaml': ('python3-yaml', 'pyyaml'), 'mcap': ('mcap', 'mcap'),
+               'numba': ('python3-numba', 'numba'), 'yaml': ('python3-yaml', 'pyyaml'), 'mcap': ('mcap', 'mcap'),
                'zstandard': ('python3-zstandard', 'zstandard'), 'hdrh': ('python3-hdrhistogram-pip', 'hdrhistogram'),
                'matplotlib': ('python3-matplotlib', 'matplotlib'), 'tqdm': ('python3-tqdm', 'tqdm'),
                'pyarrow': ('python3-pyarrow-pip', 'pyarrow')}

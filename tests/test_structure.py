@@ -21,7 +21,8 @@ import scipy.linalg
 import scipy.optimize
 
 from flexsat_ros import params
-from flexsat_ros.model.loop import PlantModel, simulate
+from flexsat_ros.model.loop import simulate
+from flexsat_ros.model.plant import PlantModel
 from flexsat_ros.model.config import plant_config, spacecraft_params
 from flexsat_ros.model.spacecraft import Spacecraft, SpacecraftParams, deflection_shape, shape_at_Lb, tip_shape
 

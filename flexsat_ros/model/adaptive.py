@@ -18,13 +18,22 @@ torque. An optional |u| limit clamps the output and flags saturation.
 Never non-finite: an adaptation step that would give a non-finite estimate is refused (the previous
 estimates are kept and ``refused`` counts it), and a sample whose torque would be non-finite raises
 NonFiniteError with the law's state unchanged. Inputs are checked where they enter (the nodes).
+
+One sample is the kernel ``sample`` (compiled, model/jit.py): the controller node calls it through
+``AdaptiveLaw``, and the whole-run loop (model/loop.py) calls it for every run and sample.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from . import NonFiniteError
+from .jit import kernel
+
+# ``sample`` outcomes: the law's state is kept unless OK (or REFUSED: the adaptation step alone refused).
+OK, REFUSED, BAD_ERROR, BAD_TORQUE = 0, 1, 2, 3
 
 
 @dataclass(frozen=True)
@@ -57,66 +66,98 @@ class ControlOutput:
     U_hat: tuple
 
 
+@kernel
+def sample(theta, last, weights, sigma, lam, limit, dt, adapt, psi, psi_dot, v, out):
+    """One sample of the law, in place: theta = [ky_hat, U_hat] carried over dt with last = (e, v) of the
+    previous sample when ``adapt``, then the control. out = [u, u_unlimited, e, saturated]; last becomes
+    this sample's (e, v). Returns OK, REFUSED, BAD_ERROR or BAD_TORQUE (theta and last then unchanged)."""
+    e = (psi_dot - v[2]) + lam * (psi - v[1])
+    if not math.isfinite(e):
+        return BAD_ERROR
+    status = OK
+    t0, t1, t2, t3 = theta[0], theta[1], theta[2], theta[3]
+    if adapt:
+        e_prev = last[0]
+        new = np.empty(4)
+        for i in range(4):
+            drive = e_prev * e_prev if i == 0 else e_prev * last[i]
+            a = weights[i]
+            z = -a * sigma * dt
+            # theta' = -a (drive + sigma theta): exact with drive held, phi1(z) = expm1(z)/z.
+            phi1 = math.expm1(z) / z if z != 0.0 else 1.0
+            new[i] = theta[i] + -a * (drive + sigma * theta[i]) * dt * phi1
+        if math.isfinite(new[0]) and math.isfinite(new[1]) and math.isfinite(new[2]) and math.isfinite(new[3]):
+            theta[:] = new
+        else:
+            status = REFUSED
+    u_free = theta[0] * e + theta[1] * v[0] + theta[2] * v[1] + theta[3] * v[2]
+    if not math.isfinite(u_free):
+        theta[0], theta[1], theta[2], theta[3] = t0, t1, t2, t3
+        out[2] = e
+        return BAD_TORQUE
+    u = u_free
+    saturated = limit > 0.0 and abs(u_free) > limit
+    if saturated:
+        u = math.copysign(limit, u_free)
+    last[0] = e
+    last[1], last[2], last[3] = v[0], v[1], v[2]
+    out[0], out[1], out[2], out[3] = u, u_free, e, 1.0 if saturated else 0.0
+    return status
+
+
+def torque_message(t_ns: int, ky_hat: float, e: float) -> str:
+    return f'non-finite torque at t = {t_ns * 1e-9:.3f} s (ky_hat = {ky_hat:g}, e = {e:g}): sample refused'
+
+
+def error_message(t_ns: int) -> str:
+    return f'non-finite tracking error at t = {t_ns * 1e-9:.3f} s'
+
+
 class AdaptiveLaw:
     """The law and its state (ky_hat, U_hat, the previous sample); ``cfg`` is a model.config.LawConfig.
 
-    ``gains`` and ``cfg`` may be replaced between samples (live parameter changes)."""
+    ``gains`` and ``cfg`` may be replaced between samples (live parameter changes). Made, it has its kernel
+    compiled or loaded (a first sample on scratch state), so a node's first sample does not wait for it."""
 
     def __init__(self, cfg):
         self.cfg = cfg
         self.gains = cfg.gains
         self.refused = 0           # adaptation steps refused for a non-finite result
+        self._out = np.zeros(4)
+        self.reset()
+        self.update(1, 0.0, 0.0, (0.0, 0.0, 0.0))
+        self.update(2, 0.0, 0.0, (0.0, 0.0, 0.0))
         self.reset()
 
     def reset(self) -> None:
         """Estimates back to their initial values; the next sample starts a fresh history."""
-        self.ky_hat = float(self.cfg.ky_hat_initial)
-        self.U_hat = [float(x) for x in self.cfg.U_hat_initial]
-        self._last = None          # (t_ns, e, v) of the previous sample
+        self.theta = np.array([self.cfg.ky_hat_initial, *self.cfg.U_hat_initial], dtype=float)
+        self._last = np.zeros(4)   # (e, v) of the previous sample
+        self._t_prev = None
 
-    def error(self, psi: float, psi_dot: float, v) -> float:
-        lam = self.gains.lam
-        return (psi_dot - v[2]) + lam * (psi - v[1])
+    @property
+    def ky_hat(self) -> float:
+        return float(self.theta[0])
 
-    def _adapt(self, dt: float, e: float, v) -> None:
-        g = self.gains
-        weights = g.rate_weights()
-        drives = (e * e, e * v[0], e * v[1], e * v[2])
-        theta = [self.ky_hat] + self.U_hat
-        for i in range(4):
-            a = weights[i]
-            z = -a * g.sigma * dt
-            # theta' = -a (drive + sigma theta): exact with drive held, phi1(z) = expm1(z)/z.
-            phi1 = math.expm1(z) / z if z != 0.0 else 1.0
-            theta[i] += -a * (drives[i] + g.sigma * theta[i]) * dt * phi1
-        if not all(map(math.isfinite, theta)):
-            self.refused += 1
-            return
-        self.ky_hat = theta[0]
-        self.U_hat = theta[1:]
+    @property
+    def U_hat(self) -> list[float]:
+        return self.theta[1:].tolist()
 
     def update(self, t_ns: int, psi: float, psi_dot: float, v) -> ControlOutput:
         """Control for the sample at t_ns (integer ns; samples must not go back in time)."""
-        if self._last is not None:
-            t_prev, e_prev, v_prev = self._last
-            if t_ns < t_prev:
-                raise ValueError(f'sample time went back ({t_ns} < {t_prev} ns)')
-        v = (float(v[0]), float(v[1]), float(v[2]))
-        e = self.error(psi, psi_dot, v)
-        if not math.isfinite(e):
-            raise NonFiniteError(f'non-finite tracking error at t = {t_ns * 1e-9:.3f} s')
-        kept = (self.ky_hat, self.U_hat)
-        if self._last is not None and self.gains.adaptation_enabled and t_ns > t_prev:
-            self._adapt((t_ns - t_prev) * 1e-9, e_prev, v_prev)
-        u_free = self.ky_hat * e + self.U_hat[0] * v[0] + self.U_hat[1] * v[1] + self.U_hat[2] * v[2]
-        if not math.isfinite(u_free):
-            self.ky_hat, self.U_hat = kept
-            raise NonFiniteError(f'non-finite torque at t = {t_ns * 1e-9:.3f} s (ky_hat = {self.ky_hat:g}, '
-                                 f'e = {e:g}): sample refused')
-        limit = self.gains.torque_limit
-        u = u_free
-        saturated = limit > 0.0 and abs(u_free) > limit
-        if saturated:
-            u = math.copysign(limit, u_free)
-        self._last = (t_ns, e, v)
-        return ControlOutput(u, u_free, e, saturated, self.ky_hat, tuple(self.U_hat))
+        t_prev = self._t_prev
+        if t_prev is not None and t_ns < t_prev:
+            raise ValueError(f'sample time went back ({t_ns} < {t_prev} ns)')
+        g = self.gains
+        adapt = t_prev is not None and g.adaptation_enabled and t_ns > t_prev
+        dt = (t_ns - t_prev) * 1e-9 if adapt else 0.0
+        status = sample(self.theta, self._last, np.array(g.rate_weights()), g.sigma, g.lam, g.torque_limit, dt,
+                        adapt, psi, psi_dot, np.asarray(v, dtype=float), self._out)
+        if status == BAD_ERROR:
+            raise NonFiniteError(error_message(t_ns))
+        if status == BAD_TORQUE:
+            raise NonFiniteError(torque_message(t_ns, self.ky_hat, self._out.item(2)))
+        self.refused += status == REFUSED
+        self._t_prev = t_ns
+        u, u_free, e, sat = self._out.tolist()
+        return ControlOutput(u, u_free, e, sat != 0.0, self.ky_hat, tuple(self.U_hat))

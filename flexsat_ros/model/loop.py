@@ -1,142 +1,34 @@
-"""The discrete closed loop the SIL runs, without ROS: this alone is ``flexsat sim``.
+"""The discrete closed loop the SIL runs, without ROS: ``flexsat sim`` is one run of it, a campaign many.
 
 At each sample t_k = k T (integer ns): the plant's measured psi, psi_dot and the generator's v(t_k) go to
 the adaptive law, which returns u_k; the plant advances to t_(k+1) with u_k held (from t_k + torque_delay
-when there is a delay) and the disturbance noise w_k held. The plant, reference and controller nodes make
-exactly these calls in this order, so a lockstep
-ROS run reproduces this loop to round-off.
+when there is a delay) and the disturbance noise w_k held. The plant, reference and controller nodes call
+the same kernels in this order (plant.period, adaptive.sample, reference.propagate), so a lockstep ROS run
+reproduces this loop bit for bit.
 
-Plant, law and generator share one shape: ``reset()``, and ``update(t_ns, ...)`` for the sample at t_ns.
+Runs of one ``Batch`` share the number of modes N, the period T and the number of samples K; every other
+parameter may differ. Each run's plant, law and generator are built as the nodes build them (PlantModel,
+AdaptiveLaw, CommandGenerator from model.config) and their arrays stacked on a leading axis of runs; the
+kernel ``fly`` flies run after run, so a run's numbers do not depend on its batch and one run alone
+(``simulate``) is a batch of one. A run whose torque or state turns non-finite, or whose tip leaves the
+model's validity, stops there with its time and reason; the others go on.
 """
 from __future__ import annotations
 
-import itertools
-import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
-from . import ValidityError
-from .adaptive import AdaptiveLaw
-from .config import LoopConfig, PlantConfig, loop_config
-from .integrate import DisturbanceNoise, PlantIntegrator, initial_state
-from .reference import CommandGenerator
-from .spacecraft import Spacecraft
+from . import NonFiniteError
+from .adaptive import BAD_ERROR, BAD_TORQUE, AdaptiveLaw, error_message, sample, torque_message
+from .config import generator_config, law_config, num_samples, plant_config
+from .integrate import work_size
+from .jit import kernel
+from .plant import OK, PlantModel, error, period
+from .reference import CommandGenerator, propagate
+from .spacecraft import MU_EARTH, R_EARTH
 
-
-class PlantModel:
-    """The plant as the plant node owns it: spacecraft, integrator, actuator, disturbance and state.
-
-    An update that would make the state non-finite or leave the model's validity raises (NonFiniteError,
-    ValidityError) and leaves the state as it was, so the caller may still apply another torque.
-
-    ``torque_delay`` D = (m + f) T (m whole periods, 0 <= f < 1, on the integer-ns grid): the torque
-    answering t_j takes effect at t_j + D. Period k then holds u_(k-m-1) over [t_k, t_k + f T) and
-    u_(k-m) over [t_k + f T, t_(k+1)), integrated as two exact sub-intervals (torque 0 before the first
-    one takes effect). ``u_in_force`` is the torque acting at the start of the period last stepped.
-    """
-
-    def __init__(self, cfg: PlantConfig):
-        self.cfg = cfg
-        self.sc = Spacecraft(cfg.spacecraft)
-        self.N = self.sc.N
-        self.T_ns = cfg.T_ns
-        self.integrator = PlantIntegrator(self.sc, self.T_ns * 1e-9, cfg.tau_d)
-        self.disturbance_enabled = cfg.disturbance_enabled
-        self.actuator_torque_limit = cfg.actuator_torque_limit
-        self.tip_bound = cfg.validity_tip_ratio * cfg.spacecraft.Lb
-        self._binned: dict[tuple[int, int], PlantIntegrator] = {}
-        self.delay_periods, f_ns = divmod(int(round(cfg.torque_delay * 1e9)), self.T_ns)
-        self._split = None
-        if f_ns:
-            self._split = tuple(PlantIntegrator(self.sc, h * 1e-9, cfg.tau_d) for h in (f_ns, self.T_ns - f_ns))
-        self.reset()
-
-    def reset(self) -> None:
-        """At rest at t = 0, the disturbance noise from its seed again."""
-        c = self.cfg
-        self.X = initial_state(self.sc)
-        self.k = 0
-        self.u_in_force = 0.0
-        # Commands not yet in force, oldest first: update(u_k) appends u_k and takes out the one acting
-        # at t_k, u_(k-m), or u_(k-m-1) with a fractional part (then u_(k-m) is next, from t_k + f T).
-        self._queue = deque([0.0] * (self.delay_periods + (self._split is not None)))
-        self.noise = DisturbanceNoise(c.disturbance_seed, c.disturbance_amplitude, c.tau_d, self.T_ns * 1e-9)
-
-    @property
-    def t_ns(self) -> int:
-        return self.k * self.T_ns
-
-    def measurement(self) -> tuple[float, float]:
-        """(psi, psi_dot): all a bus measures."""
-        return self.X.item(0), self.X.item(self.N + 1)
-
-    def actuate(self, u: float) -> tuple[float, bool]:
-        """The torque the actuator applies for a commanded u, and whether it saturated."""
-        limit = self.actuator_torque_limit
-        if limit > 0.0 and abs(u) > limit:
-            return math.copysign(limit, u), True
-        return u, False
-
-    def update(self, t_ns: int, u: float) -> float:
-        """Take u (through the actuator) as the answer to the current sample t_ns and advance one period,
-        u held from t_ns (+ torque_delay); returns the actuator's torque for u."""
-        u_a, w = self.actuate(u)[0], self._w()
-        if self.delay_periods == 0 and self._split is None:
-            self._commit(t_ns, self.integrator.advance(self.X, u_a, w))
-            self.u_in_force = u_a
-            return u_a
-        queue = [*self._queue, u_a]
-        in_force = queue.pop(0)
-        if self._split is None:            # whole periods: u_(k-m) over the whole period
-            X = self.integrator.advance(self.X, in_force, w)
-        else:
-            X = self._split[1].advance(self._split[0].advance(self.X, in_force, w), queue[0], w)
-        self._commit(t_ns, X)
-        self._queue, self.u_in_force = deque(queue), in_force
-        return u_a
-
-    def binned(self, parts: int, n: int) -> PlantIntegrator:
-        """The integrator over ``parts`` n-ths of a period (built once; the whole period's is the model's)."""
-        if parts == n:
-            return self.integrator
-        if (parts, n) not in self._binned:
-            self._binned[parts, n] = PlantIntegrator(
-                self.sc, self.T_ns * 1e-9 * parts / n, self.cfg.tau_d,
-                substeps=max(1, math.ceil(self.integrator.substeps * parts / n)))
-        return self._binned[parts, n]
-
-    def update_binned(self, t_ns: int, u_bins: list[float]) -> None:
-        """Advance one period split into len(u_bins) equal sub-intervals, each with its own torque; each
-        run of equal torques is integrated as one interval (a period without change as update() does)."""
-        n, w, X = len(u_bins), self._w(), self.X
-        for u, run in itertools.groupby(u_bins):
-            X = self.binned(len(list(run)), n).advance(X, self.actuate(u)[0], w)
-        self._commit(t_ns, X)
-
-    def _w(self) -> float:
-        return self.noise.at(self.k) if self.disturbance_enabled else 0.0
-
-    def _commit(self, t_ns: int, X: np.ndarray) -> None:
-        if t_ns != self.t_ns:
-            raise ValueError(f'plant is at t = {self.t_ns} ns, asked to update from {t_ns} ns')
-        tip = float(self.sc.tip @ X[1:self.N + 1])
-        if abs(tip) > self.tip_bound:
-            raise ValidityError(f'diverged: |tip deflection| {abs(tip):.4g} m > {self.tip_bound:g} m '
-                                f'(validity bound) at t = {(t_ns + self.T_ns) * 1e-9:.3f} s')
-        self.X = X
-        self.k += 1
-
-
-def bin_arrivals(u_held: float, arrivals: list[tuple[float, float]], n_bins: int) -> list[float]:
-    """Torques of n_bins equal sub-intervals of a period: each arrival (fraction of the period, u) takes
-    effect from the first bin boundary after it; before the first one u_held is in force."""
-    u_bins = [u_held] * n_bins
-    for fraction, u in arrivals:
-        first = max(math.ceil(fraction * n_bins), 0)
-        u_bins[first:] = [u] * (n_bins - first)
-    return u_bins
+LAW, PLANT = 1, 2           # which part stopped a run (``fly``'s stop[r, 0])
 
 
 @dataclass
@@ -155,37 +47,173 @@ class LoopResult:
     values: dict
 
 
+@dataclass
+class Diverged:
+    """A run stopped by a non-finite torque or state or the validity bound: when (sim time [s]) and why."""
+    t: float
+    reason: str
+    error: ValueError        # what simulate raises for it
+
+
+# Every parameter the loop uses, read back from the objects it built (plant, law, generator); a parameter
+# missing here does not reach the simulation and a campaign must not disperse it.
+APPLIED = {
+    'num_modes': lambda pl, law, gen: pl.sc.N,
+    'hub_inertia': lambda pl, law, gen: pl.sc.params.J,
+    'appendage_inertia': lambda pl, law, gen: pl.sc.params.J1,
+    'mass_per_length': lambda pl, law, gen: pl.sc.params.rho,
+    'bending_stiffness': lambda pl, law, gen: pl.sc.params.EI,
+    'damping_coefficient': lambda pl, law, gen: pl.sc.params.CI,
+    'appendage_length': lambda pl, law, gen: pl.sc.params.Lb,
+    'hub_radius': lambda pl, law, gen: pl.sc.params.r,
+    'orbit_altitude': lambda pl, law, gen: (MU_EARTH / pl.sc.params.Omega ** 2) ** (1.0 / 3.0) - R_EARTH,
+    'rate_hz': lambda pl, law, gen: 1e9 / pl.T_ns,
+    'duration': lambda pl, law, gen: None,      # filled from K T by Batch.applied_values
+    'disturbance_enabled': lambda pl, law, gen: pl.disturbance_enabled,
+    'disturbance_amplitude': lambda pl, law, gen: pl.noise.amplitude,
+    'disturbance_time_constant': lambda pl, law, gen: pl.integrator.tau_d,
+    'disturbance_seed': lambda pl, law, gen: pl.noise.seed,
+    'actuator_torque_limit': lambda pl, law, gen: pl.actuator_torque_limit,
+    'validity_tip_ratio': lambda pl, law, gen: pl.tip_bound / pl.sc.params.Lb,
+    'torque_delay': lambda pl, law, gen: pl.torque_delay,
+    'lam': lambda pl, law, gen: law.gains.lam,
+    'gamma': lambda pl, law, gen: law.gains.gamma,
+    'Gamma': lambda pl, law, gen: [float(x) for x in law.gains.Gamma],
+    'sigma': lambda pl, law, gen: law.gains.sigma,
+    'rate_convention': lambda pl, law, gen: law.gains.rate_convention,
+    'torque_limit': lambda pl, law, gen: law.gains.torque_limit,
+    'adaptation_enabled': lambda pl, law, gen: law.gains.adaptation_enabled,
+    'ky_hat_initial': lambda pl, law, gen: law.ky_hat,
+    'U_hat_initial': lambda pl, law, gen: law.U_hat,
+    'zeta_c': lambda pl, law, gen: gen.zeta_c,
+    'omega_c': lambda pl, law, gen: gen.omega_c,
+    'target_pitch': lambda pl, law, gen: float(gen.v[0]),
+}
+
+
+@kernel
+def fly(K, dt, WT, VT, substeps, split, Mpp, L, c, tip, tip_bound, act_limit, queue_len, X0, noise,
+        theta0, weights, sigma, lam, limit, adapt, Phi_v, v0, X, v, u, e, ky, U, sat, stop):
+    """Every run r over K samples, into the records X[r] (K + 1 states), v[r], u[r], e[r], ky[r], U[r],
+    sat[r]. A stopped run has stop[r] = [LAW or PLANT, the part's outcome, sample k, e or the tip deflection,
+    ky_hat]; its records end at k."""
+    R, n_X = X.shape[0], X.shape[2]
+    buf, mid = np.empty(work_size(Mpp.shape[1])), np.empty(n_X)
+    out, info, last, theta = np.zeros(4), np.zeros(3), np.zeros(4), np.zeros(4)
+    for r in range(R):
+        X[r, 0, :] = X0[r]
+        v[r, 0, :] = v0[r]
+        theta[:] = theta0[r]
+        queue = np.zeros(queue_len[r])
+        for k in range(K):
+            if k:
+                propagate(Phi_v[r], v[r, k - 1], v[r, k])
+            Xk = X[r, k]
+            status = sample(theta, last, weights[r], sigma[r], lam[r], limit[r], dt, k > 0 and adapt[r], Xk[0],
+                            Xk[Mpp.shape[1] + 1], v[r, k], out)
+            if status == BAD_ERROR or status == BAD_TORQUE:
+                stop[r, 0], stop[r, 1], stop[r, 2], stop[r, 3], stop[r, 4] = LAW, status, k, out[2], theta[0]
+                break
+            u[r, k], e[r, k], sat[r, k] = out[0], out[2], out[3] != 0.0
+            ky[r, k] = theta[0]
+            U[r, k, 0], U[r, k, 1], U[r, k, 2] = theta[1], theta[2], theta[3]
+            status = period(WT[r], VT[r], substeps[r], split[r], Mpp[r], L[r], c[r], tip[r], tip_bound[r],
+                            act_limit[r], Xk, queue, out[0], noise[r, k], buf, mid, X[r, k + 1], info)
+            if status != OK:
+                stop[r, 0], stop[r, 1], stop[r, 2], stop[r, 3] = PLANT, status, k, info[0]
+                break
+        if stop[r, 0] == 0.0:
+            propagate(Phi_v[r], v[r, K - 1], v[r, K])
+
+
+class Batch:
+    """The stacked plant, law and generator arrays of runs sharing N, T and K (run first)."""
+
+    def __init__(self, runs: list[dict]):
+        if not runs:
+            raise ValueError('a batch needs at least one run')
+        self.values = [dict(v) for v in runs]
+        built = [(PlantModel(plant_config(v)), AdaptiveLaw(law_config(v)), CommandGenerator(generator_config(v)))
+                 for v in self.values]
+        self._built = built
+        pl0 = built[0][0]
+        self.N, self.T_ns = pl0.N, pl0.T_ns
+        self.K = num_samples(self.T_ns, self.values[0]['duration'])
+        for v, (pl, _, _) in zip(self.values, built):
+            if (pl.N, pl.T_ns, num_samples(pl.T_ns, v['duration'])) != (self.N, self.T_ns, self.K):
+                raise ValueError('runs of one batch must share num_modes, rate_hz and the number of samples')
+        self.R = len(runs)
+        plants = [pl for pl, _, _ in built]
+        laws = [law for _, law, _ in built]
+        gens = [gen for _, _, gen in built]
+        stack = np.stack
+        self.plant = (stack([p.WT for p in plants]), stack([p.VT for p in plants]),
+                      stack([p.substeps for p in plants]), np.array([p.delay_fraction_ns > 0 for p in plants]),
+                      *(stack([p.integrator.terms[i] for p in plants]) for i in range(3)),
+                      stack([p.sc.tip for p in plants]), np.array([p.tip_bound for p in plants]),
+                      np.array([p.actuator_torque_limit for p in plants], dtype=float),
+                      np.array([len(p.queue) for p in plants]), stack([p.X for p in plants]))
+        self.law = (stack([law.theta for law in laws]), np.array([law.gains.rate_weights() for law in laws]),
+                    *(np.array([getattr(law.gains, k) for law in laws], dtype=float)
+                      for k in ('sigma', 'lam', 'torque_limit')),
+                    np.array([law.gains.adaptation_enabled for law in laws]))
+        self.generator = (stack([gen.transition(self.T_ns) for gen in gens]), stack([gen.v for gen in gens]))
+
+    def applied_values(self, i: int) -> dict:
+        """Run i's parameters as its built model holds them (every name of APPLIED)."""
+        pl, law, gen = self._built[i]
+        out = {name: get(pl, law, gen) for name, get in APPLIED.items()}
+        out['duration'] = self.K * self.T_ns * 1e-9
+        return out
+
+    def noise(self) -> np.ndarray:
+        """w_k of every run, R x K, drawn as each run's own DisturbanceNoise draws them."""
+        return np.stack([pl.noise.take(0, self.K) if pl.disturbance_enabled else np.zeros(self.K)
+                         for pl, _, _ in self._built])
+
+    def reason(self, i: int, stop: np.ndarray) -> Diverged:
+        """Run i's stop record as simulate's exception and its time."""
+        part, status, k = int(stop[0]), int(stop[1]), int(stop[2])
+        t_ns = k * self.T_ns
+        if part == PLANT:
+            exc, t_ns = error(status, t_ns + self.T_ns, float(stop[3]), self._built[i][0].tip_bound), t_ns + self.T_ns
+        elif status == BAD_TORQUE:
+            exc = NonFiniteError(torque_message(t_ns, float(stop[4]), float(stop[3])))
+        else:
+            exc = NonFiniteError(error_message(t_ns))
+        return Diverged(t_ns * 1e-9, str(exc), exc)
+
+
+def run_batch(batch: Batch) -> list:
+    """Fly every run of the batch; one LoopResult or Diverged per run, in order."""
+    K, R, N = batch.K, batch.R, batch.N
+    X = np.empty((R, K + 1, 2 * N + 3))
+    v = np.empty((R, K + 1, 3))
+    u, e, ky = np.empty((R, K)), np.empty((R, K)), np.empty((R, K))
+    U, sat, stop = np.empty((R, K, 3)), np.zeros((R, K), dtype=bool), np.zeros((R, 5))
+    fly(K, batch.T_ns * 1e-9, *batch.plant, batch.noise(), *batch.law, *batch.generator,
+        X, v, u, e, ky, U, sat, stop)
+    t = np.arange(K + 1) * (batch.T_ns * 1e-9)
+    tips = batch.plant[7]
+    out = []
+    for i in range(R):
+        if stop[i, 0]:
+            out.append(batch.reason(i, stop[i]))
+            continue
+        tip = X[i, :, 1:N + 1] @ tips[i]
+        out.append(LoopResult(t, X[i], v[i], u[i], e[i], ky[i], U[i], sat[i], tip, N, batch.values[i]))
+    return out
+
+
+def simulate_many(runs: list[dict]) -> list:
+    """run_batch(Batch(runs)): one LoopResult or Diverged per run, in order."""
+    return run_batch(Batch(runs))
+
+
 def simulate(values: dict) -> LoopResult:
-    """``flexsat sim``: the loop of the flat parameter values (params.resolve)."""
-    return run(loop_config(values), values)
-
-
-def run(cfg: LoopConfig, values: dict | None = None) -> LoopResult:
-    plant, gen, law = PlantModel(cfg.plant), CommandGenerator(cfg.generator), AdaptiveLaw(cfg.law)
-    K = cfg.num_samples
-    N = plant.N
-    X = np.empty((K + 1, plant.X.size))
-    # Per-sample scalars and v are collected in lists and converted once at the end: the same numbers as
-    # filling arrays element by element, at a fraction of the per-sample cost. (v is never modified in
-    # place: each update makes a new array, so keeping the references is safe.)
-    v = [None] * (K + 1)
-    u, e, ky, U, sat = [0.0] * K, [0.0] * K, [0.0] * K, [None] * K, [False] * K
-    step, reference, control = plant.update, gen.update, law.update
-    T_ns = plant.T_ns
-    for k in range(K):
-        t_ns = k * T_ns                          # plant.t_ns
-        Xk = plant.X
-        X[k] = Xk
-        vk = v[k] = reference(t_ns)
-        out = control(t_ns, Xk.item(0), Xk.item(N + 1), vk)   # plant.measurement()
-        u[k], e[k], ky[k], U[k], sat[k] = out.u, out.e, out.ky_hat, out.U_hat, out.saturated
-        step(t_ns, out.u)
-    X[K] = plant.X
-    v[K] = gen.update(plant.t_ns)
-    v = np.array(v)
-    U = np.array(U, dtype=float).reshape(K, 3)
-    t = np.arange(K + 1) * (plant.T_ns * 1e-9)
-    tip = X[:, 1:N + 1] @ plant.sc.tip
-    return LoopResult(t, X, v, np.array(u, dtype=float), np.array(e, dtype=float), np.array(ky, dtype=float),
-                      U, np.array(sat, dtype=bool), tip, N, dict(values or {}))
-
+    """``flexsat sim``: the loop of the flat parameter values (params.resolve); raises NonFiniteError or
+    ValidityError, with the time, for a run that stops."""
+    r = simulate_many([values])[0]
+    if isinstance(r, Diverged):
+        raise r.error
+    return r

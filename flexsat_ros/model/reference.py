@@ -5,6 +5,7 @@
 v1 holds the target psi*, v2 is the pitch reference [rad], v3 = v2_dot [rad/s]. Time is kept in integer
 nanoseconds, so a sample time k T is exact; a step of any length uses expm(A1 dt), cached per length.
 A new target replaces v1 at the generator's current time: a new maneuver from the current (v2, v3).
+A step is the kernel ``propagate`` (compiled, model/jit.py), which the whole-run loop also calls.
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import numpy as np
 import scipy.linalg
 
 from . import NonFiniteError
+from .jit import kernel
 
 
 def generator_matrix(zeta_c: float, omega_c: float) -> np.ndarray:
@@ -19,23 +21,32 @@ def generator_matrix(zeta_c: float, omega_c: float) -> np.ndarray:
     return np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [w2, -w2, -2.0 * zeta_c * omega_c]])
 
 
+@kernel
+def propagate(Phi, v, out):
+    """out = Phi v, each entry summed over v's index in order."""
+    for i in range(3):
+        out[i] = Phi[i, 0] * v[0] + Phi[i, 1] * v[1] + Phi[i, 2] * v[2]
+
+
 class CommandGenerator:
-    """The generator and its state v at time t_ns; ``cfg`` is a model.config.GeneratorConfig."""
+    """The generator and its state v at time t_ns; ``cfg`` is a model.config.GeneratorConfig. Made, it has
+    its kernel compiled or loaded, so a node's first sample does not wait for it."""
 
     def __init__(self, cfg):
         self.cfg = cfg
         self._cache: dict[int, np.ndarray] = {}
+        propagate(np.eye(3), np.zeros(3), np.empty(3))
         self.reset()
 
     def reset(self, t_ns: int = 0) -> None:
         """A new maneuver: v = (psi*, 0, 0) at t_ns, with the configured shape."""
-        self._A1 = generator_matrix(self.cfg.zeta_c, self.cfg.omega_c)
-        self._cache.clear()
+        self.set_shape(self.cfg.zeta_c, self.cfg.omega_c)
         self.t_ns = t_ns
         self.v = np.array([self.cfg.target, 0.0, 0.0])
 
     def set_shape(self, zeta_c: float, omega_c: float) -> None:
         """New zeta_c, omega_c from the current time on."""
+        self.zeta_c, self.omega_c = zeta_c, omega_c
         self._A1 = generator_matrix(zeta_c, omega_c)
         self._cache.clear()
 
@@ -56,7 +67,8 @@ class CommandGenerator:
         if dt < 0:
             raise ValueError(f'command generator cannot go back in time ({t_ns} < {self.t_ns} ns)')
         if dt:
-            v = self.transition(dt) @ self.v
+            v = np.empty(3)
+            propagate(self.transition(dt), self.v, v)
             if not np.isfinite(v).all():
                 raise NonFiniteError(f'non-finite reference at t = {t_ns * 1e-9:.3f} s: refused')
             self.v = v

@@ -46,7 +46,7 @@ from std_srvs.srv import Trigger
 from .. import interface as m
 from ..model import NonFiniteError, ValidityError
 from ..model.config import num_samples, plant_config
-from ..model.loop import PlantModel, bin_arrivals
+from ..model.plant import PlantModel, bin_arrivals
 from . import checks, parameters
 from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, level_of, summary
 from .faults import Faults

@@ -21,7 +21,7 @@ import numpy as np
 
 from .. import params
 from ..interface import NODES
-from .report import PlotPathError
+from .figure_path import PlotPathError
 
 # `flexsat record` runs the recorder node; the other node commands carry the node's name.
 NODE_COMMANDS = {('record' if name == 'recorder' else name): module for name, module in NODES.items()}

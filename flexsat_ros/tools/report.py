@@ -7,11 +7,11 @@ loop (``from_loop``) or from a bag (``flexsat_ros.bag.run``), so `flexsat sim`, 
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 
 from ..trajectory import Trajectory, deflection_at_Lb  # noqa: F401  (report.Trajectory for callers)
+from .figure_path import PlotPathError, plot_path  # noqa: F401  (report.plot_path for callers)
 
 # What the paper reports for its runs (Figs. 2-5, Section 4 text); None where it gives no number.
 # 'max_abs_deflection' is the paper's "maximum tip deflection": it matches our max_abs_deflection_at_Lb
@@ -76,45 +76,6 @@ def summary_text(m: dict, case: str | None = None) -> str:
         lines.append("paper's peak deflection beside both readings of eq. (1): the tip l = r + Lb, and "
                      'l = Lb, the one its A1-A4 values match (docs/reproduction.md)')
     return '\n'.join(lines)
-
-
-class PlotPathError(ValueError):
-    """A figure path that cannot be written: reported before any run starts."""
-
-
-def _formats() -> set[str]:
-    from matplotlib.backend_bases import FigureCanvasBase
-    # pgf needs a LaTeX installation, raw and rgba are pixel dumps rather than figures
-    return set(FigureCanvasBase.get_supported_filetypes()) - {'pgf', 'raw', 'rgba'}
-
-
-def plot_path(path: str | None) -> str | None:
-    """The path a figure for ``path`` will be written to, checked before any work starts.
-
-    PlotPathError if the directory does not exist or is not writable, or the extension is not one
-    matplotlib writes. An existing file is never overwritten: the next free name is returned instead
-    (fig.png -> fig-2.png, fig-3.png, ...). None stays None (no figure asked for).
-    """
-    if path is None:
-        return None
-    folder = os.path.dirname(os.path.abspath(path))
-    stem, ext = os.path.splitext(path)
-    formats = _formats()
-    if ext.lower().lstrip('.') not in formats:
-        raise PlotPathError(f'figure {path}: extension {repr(ext) if ext else "(none)"} is not one matplotlib writes; '
-                            f'accepted: {", ".join(sorted(formats))}')
-    if not os.path.isdir(folder):
-        raise PlotPathError(f'figure {path}: directory {folder} does not exist')
-    if not os.access(folder, os.W_OK):
-        raise PlotPathError(f'figure {path}: directory {folder} is not writable')
-    if os.path.isdir(path):
-        raise PlotPathError(f'figure {path}: is a directory')
-    n = 1
-    free = path
-    while os.path.exists(free):
-        n += 1
-        free = f'{stem}-{n}{ext}'
-    return free
 
 
 def _plot_readable(ax, t, y, name: str, unit: str) -> None:

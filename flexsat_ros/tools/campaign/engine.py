@@ -1,4 +1,4 @@
-"""Fly a campaign's runs: batches of runs through model/batch.py, on this machine's cores or on Dask.
+"""Fly a campaign's runs: batches of runs through model/loop.py, on this machine's cores or on Dask.
 
 A task is a batch of (index, seed, values) sharing N, T and K; it returns one row per run (the applied
 parameters read back from the built model, every metric, pass/fail per requirement, status) and the run's
@@ -19,12 +19,11 @@ from multiprocessing import get_context
 import numpy as np
 
 from .. import report
-from ...model.batch import APPLIED, Batch, Diverged, run_batch
+from ...model.loop import APPLIED, Batch, Diverged, run_batch, simulate
 from ...model.config import num_samples, period_ns
-from ...model.loop import simulate
 
-MEMORY_PER_TASK = 1e9       # bytes of recorded trajectories one task may hold
-MAX_BATCH = 256             # runs per task: throughput is flat beyond this (bench/campaign.py)
+MEMORY_PER_CHUNK = 64e6     # bytes of full-rate records of the runs a task flies together
+MAX_BATCH = 256             # runs per task: fewer tasks cost less to schedule, more balance the workers
 RESTARTS = 3                # times a broken local pool is rebuilt before giving up
 # BLAS thread count changes the round-off of the model's matrix exponentials, so every run is flown with
 # single-threaded BLAS (set before a worker starts; Dask's nanny sets the same by default): the table is
@@ -105,9 +104,18 @@ def _check_blas() -> None:
                           f'every engine computes the same numbers); this one has {threads!r}')
 
 
+def record_bytes(values: dict) -> int:
+    """Memory of one run's full-rate records (loop.run_batch), from its values."""
+    T = period_ns(values['rate_hz'])
+    return (num_samples(T, values['duration']) + 1) * (2 * values['num_modes'] + 13) * 8
+
+
 def fly(items: list, info: dict) -> list:
-    """One task: [(index, seed, values)] -> [(row, trajectory or None)]."""
+    """One task: [(index, seed, values)] -> [(row, trajectory or None)], flown MEMORY_PER_CHUNK at a time."""
     _check_blas()
+    size = max(1, int(MEMORY_PER_CHUNK // record_bytes(items[0][2])))
+    if len(items) > size:
+        return [out for i in range(0, len(items), size) for out in fly(items[i:i + size], info)]
     try:
         batch = Batch([values for _, _, values in items])
     except Exception as exc:                    # noqa: BLE001 - a run that cannot be built is its row
@@ -131,19 +139,18 @@ def fly(items: list, info: dict) -> list:
 
 def batches(items: list, workers: int, batch_size: int | None = None) -> list[list]:
     """Group runs by (N, T, K) and cut each group into tasks of at most ``batch_size`` runs (default: the
-    fewest tasks within MAX_BATCH and MEMORY_PER_TASK, in a multiple of ``workers`` of even size, so
-    every worker finishes at about the same time)."""
+    fewest tasks within MAX_BATCH, in a multiple of ``workers`` of even size, so every worker finishes at
+    about the same time)."""
     groups: dict = {}
     for item in items:
         v = item[2]
         T = period_ns(v['rate_hz'])
         groups.setdefault((v['num_modes'], T, num_samples(T, v['duration'])), []).append(item)
     out = []
-    for (N, _, K), group in groups.items():
+    for group in groups.values():
         size = batch_size
         if not size:
-            cap = max(1, min(MAX_BATCH, int(MEMORY_PER_TASK // ((K + 1) * (2 * N + 13) * 8))))
-            rounds = math.ceil(len(group) / (workers * cap))
+            rounds = math.ceil(len(group) / (workers * MAX_BATCH))
             size = math.ceil(len(group) / (workers * rounds))
         out += [group[i:i + size] for i in range(0, len(group), size)]
     return out

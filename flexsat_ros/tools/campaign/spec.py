@@ -33,7 +33,7 @@ import numpy as np
 import yaml
 
 from ... import params
-from ...model.batch import APPLIED
+from ...model.loop import APPLIED
 
 DISTRIBUTIONS = {       # name: required keys (optional ones are read where used)
     'uniform': ('low', 'high'),

@@ -1,0 +1,21 @@
+"""Compilation of the model's kernels with numba (docs/engine.md says why numba and what it costs).
+
+A kernel is plain Python over numpy arrays; ``kernel`` compiles it on first call, with IEEE semantics
+(no fast-math: no reassociation, no fused multiply-add), so a kernel called alone and the same kernel
+inlined into the whole-run loop give the same numbers bit for bit. Division follows numpy (x / 0 is inf or
+nan, never an exception): a diverging run is stopped by the model's checks, not by the compiler's.
+
+Compiled code is cached next to the sources, else in the user's cache directory (numba's own locators, or
+NUMBA_CACHE_DIR); where neither is writable (a read-only install without a home) kernels compile in
+every process instead of failing.
+"""
+from __future__ import annotations
+
+import numba
+
+
+def kernel(fn):
+    try:
+        return numba.njit(cache=True, error_model='numpy', nogil=True)(fn)
+    except RuntimeError:                # numba: 'cannot cache function ...: no locator available'
+        return numba.njit(cache=False, error_model='numpy', nogil=True)(fn)
