@@ -67,9 +67,11 @@ print(json.dumps(out))
 
 
 def basilisk(duration: float, rate: float, repeat: int) -> dict | None:
-    """bench/basilisk_hinged.py's JSON, or None (with the reason printed) where Basilisk is missing."""
-    out = subprocess.run([sys.executable, str(c.BENCH_DIR / 'basilisk_hinged.py'), '--duration', str(duration),
-                          '--rate', str(rate), '--repeat', str(repeat)], capture_output=True, text=True, timeout=1800)
+    """bench/basilisk_hinged.py's JSON, or None (with the reason printed) where Basilisk is missing. Its
+    cheapest run (a constant torque: dynamics alone, no control module) is the anchor."""
+    out = subprocess.run([sys.executable, str(c.BENCH_DIR / 'basilisk_hinged.py'), '--torque', 'const', '--duration',
+                          str(duration), '--rate', str(rate), '--repeat', str(repeat)], capture_output=True, text=True,
+                         timeout=1800)
     if out.returncode:
         print(f'Basilisk anchor skipped: {out.stderr.strip().splitlines()[-1:] or out.returncode}', flush=True)
         return None

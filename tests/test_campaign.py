@@ -214,34 +214,60 @@ def rows_on_disk(out: Path) -> dict:
     return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in (out / 'rows').glob('[0-9]*.json')}
 
 
+@pytest.fixture(scope='module')
+def flown_many(tmp_path_factory):
+    """A campaign of 200 short runs: enough that no run of the faults below can finish it while the test
+    reacts to a row (it stops the workers with SIGSTOP the moment it sees one)."""
+    tmp = tmp_path_factory.mktemp('campaign_many')
+    spec = write_spec(tmp / 'spec.yaml', runs=200)
+    out = tmp / 'dir'
+    assert cli.main(['campaign', 'run', spec, '--out', str(out), '--json', '--no-figures']) == 0
+    return spec, out, store.read_table(str(out / 'runs.parquet'))
+
+
+def hold(pids: list[int]) -> list[int]:
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    return pids
+
+
+def release(pids: list[int]) -> None:
+    for pid in pids:
+        os.kill(pid, signal.SIGCONT)
+
+
 @pytest.mark.slow
-def test_interrupted_campaign_resumes_through_lost_workers_to_the_same_table(flown, tmp_path):
+def test_interrupted_campaign_resumes_through_lost_workers_to_the_same_table(flown_many, tmp_path):
     """One campaign directory through every fault, each time resumed by the same command: Ctrl-C keeps the
     finished runs; a resume whose local pool worker is SIGKILLed replaces it and loses nothing; runs removed
     from DIR are flown again, and only they, by a real Dask cluster that loses a worker mid-campaign. The
     table is the one flown without faults, row for row."""
-    spec, _, rows = flown
+    spec, _, rows = flown_many
     out = tmp_path / 'dir'
     args = ['run', spec, '--out', out, '--batch', '1', '--json', '--no-figures']
     with ProcessSet(log_dir=tmp_path / 'logs') as procs:
         proc = run_cli([*args, '--workers', '1'], procs, 'interrupted')
         wait_rows(out, 2, proc)
+        held = hold(worker_pids(proc.pid))
         proc.send_signal(signal.SIGINT)
+        release(held)                           # a few more runs may finish before the pool ends them
         assert proc.wait(60) == 130
         assert 'run the same command to resume' in proc.output()
         kept = rows_on_disk(out)
-        assert 2 <= len(kept) < 8
+        assert 2 <= len(kept) < 200
 
         proc = run_cli([*args, '--workers', '2'], procs, 'worker_killed')
         wait_rows(out, len(kept) + 1, proc)
         victims = worker_pids(proc.pid)
         assert victims, 'no pool workers found'
+        hold(victims)
         os.kill(victims[0], signal.SIGKILL)
+        release(victims[1:])
         assert proc.wait(120) == 0, proc.output()
-        assert json.loads(proc.output().strip().splitlines()[-1])['runs_flown_now'] == 8 - len(kept)
+        assert json.loads(proc.output().strip().splitlines()[-1])['runs_flown_now'] == 200 - len(kept)
         assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)
 
-        removed = ('000001.json', '000004.json', '000005.json', '000006.json')
+        removed = [f'{i:06d}.json' for i in range(1, 200, 2)]
         for name in removed:
             (out / 'rows' / name).unlink()
         untouched = rows_on_disk(out)

@@ -83,9 +83,9 @@ def test_kernels_compile_where_no_cache_can_be_written(tmp_path):
     shutil.copytree(REPO / 'flexsat_ros', tree / 'flexsat_ros', ignore=shutil.ignore_patterns('__pycache__'))
     env = {'PATH': os.environ['PATH'], 'HOME': str(tree), 'PYTHONPATH': str(tree), 'PYTHONDONTWRITEBYTECODE': '1'}
     cmd = [sys.executable, '-m', 'flexsat_ros.tools.cli', 'sim', '-p', 'duration:=2.0', '--json']
-    if os.geteuid() == 0:       # root writes through permissions: a read-only bind mount, in a namespace of its own
-        cmd = ['unshare', '--mount', '--propagation', 'private', 'sh', '-c', 'mount --bind -o ro "$0" "$0" && exec "$@"',
-               str(tree), *cmd]
+    if os.geteuid() == 0:       # root writes through permissions: a read-only bind mount in a mount namespace
+        cmd = ['unshare', '--mount', '--propagation', 'private', 'sh', '-c',
+               'mount --bind -o ro "$0" "$0" && exec "$@"', str(tree), *cmd]
     else:
         for d in (tree, *tree.rglob('*')):
             if d.is_dir():

@@ -126,7 +126,8 @@ def _g(Mpp, L, c, X, u, gv):
     w0, wp_m, J1, Om = c[0], c[1], c[2], c[3]
     psi, psid, d = X[0], X[N + 1], X[2 * N + 2]
     Om2 = Om * Om
-    s2, c2, s1 = math.sin(2.0 * psi), math.cos(2.0 * psi), math.sin(psi)
+    s1, c1 = math.sin(psi), math.cos(psi)
+    s2, c2 = 2.0 * s1 * c1, (c1 - s1) * (c1 + s1)          # sin 2 psi, cos 2 psi
     h_psi = -3.0 * Om2 * s2 * (J1 - 0.5 * s) - 2.0 * (psid + Om) * pMpd - 3.0 * Om2 * c2 * mp
     beta = psid * psid + 2.0 * Om * psid + 3.0 * Om2 * s1 * s1
     gm = -1.5 * Om2 * s2

@@ -15,13 +15,14 @@ model's validity, stops there with its time and reason; the others go on.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import NonFiniteError
 from .adaptive import BAD_ERROR, BAD_TORQUE, AdaptiveLaw, error_message, sample, torque_message
-from .config import generator_config, law_config, num_samples, plant_config
+from .config import generator_config, law_config, num_samples, period_ns, plant_config
 from .integrate import work_size
 from .jit import kernel
 from .plant import OK, PlantModel, error, period
@@ -182,6 +183,22 @@ class Batch:
         else:
             exc = NonFiniteError(error_message(t_ns))
         return Diverged(t_ns * 1e-9, str(exc), exc)
+
+
+def record_bytes(values: dict) -> int:
+    """Memory of one run's records in run_batch, from its flat values."""
+    K = num_samples(period_ns(values['rate_hz']), values['duration'])
+    return (K + 1) * (2 * values['num_modes'] + 13) * 8
+
+
+def check_memory(values: dict) -> None:
+    """MemoryError, before any work, if a run of these values would not fit in the memory available: its
+    records and the report's arrays made from them (about as many again)."""
+    need, avail = 2 * record_bytes(values), os.sysconf('SC_AVPHYS_PAGES') * os.sysconf('SC_PAGE_SIZE')
+    if need > avail:
+        raise MemoryError(f'a run of {values["duration"]:g} s at {values["rate_hz"]:g} Hz with {values["num_modes"]} '
+                          f'modes needs about {need / 2**30:.3g} GiB, {avail / 2**30:.3g} GiB available; shorten '
+                          'duration')
 
 
 def run_batch(batch: Batch) -> list:

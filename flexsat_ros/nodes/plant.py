@@ -223,8 +223,11 @@ class PlantNode(Node):
             return
         try:
             self._advance(u)
-        except (NonFiniteError, ValidityError) as exc:
+        except NonFiniteError as exc:       # a torque no plant could take: refused, the sample kept
             self.faults.report('refused', f'torque {u:.6g} N m for t = {t * 1e-9:.3f} s refused: {exc}')
+            return
+        except ValidityError as exc:        # the loop diverged: the run ends, as `flexsat sim`'s does
+            self._fail(exc)
             return
         self._lost_in_row = 0
         self.faults.clear('timeout')

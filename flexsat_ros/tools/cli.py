@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import os
 import sys
 
 import numpy as np
@@ -40,11 +39,14 @@ def _add_param_options(p: argparse.ArgumentParser) -> None:
 def _cmd_sim(a) -> int:
     from . import report
     from ..model import NonFiniteError, ValidityError
-    from ..model.loop import simulate
+    from ..model.loop import check_memory, simulate
 
     a.plot = report.plot_path(a.plot)
     values = params.resolve(a.params_file, a.assignments)
-    check_memory(values)
+    try:
+        check_memory(values)
+    except MemoryError as exc:
+        raise UsageError(str(exc)) from None
     try:
         with np.errstate(over='ignore', invalid='ignore'):   # divergence is reported below, once
             result = simulate(values)
@@ -64,18 +66,6 @@ def _cmd_sim(a) -> int:
         if a.plot:
             print(f'figure: {a.plot}')
     return 0
-
-
-def check_memory(values: dict) -> None:
-    """UsageError, before any work, if the run's arrays would not fit in the memory available."""
-    from ..model.config import num_samples, period_ns
-    K = num_samples(period_ns(values['rate_hz']), values['duration'])
-    # State rows (2N + 3), reference (3), controls and report arrays (about 12), float64, held about twice.
-    need = (K + 1) * (2 * values['num_modes'] + 18) * 8 * 2
-    avail = os.sysconf('SC_AVPHYS_PAGES') * os.sysconf('SC_PAGE_SIZE')
-    if need > avail:
-        raise UsageError(f'a run of {values["duration"]:g} s at {values["rate_hz"]:g} Hz needs about '
-                         f'{need / 2**30:.3g} GiB, {avail / 2**30:.3g} GiB available; shorten duration')
 
 
 def _cmd_params(a) -> int:

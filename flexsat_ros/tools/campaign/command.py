@@ -5,8 +5,9 @@
     flexsat campaign rerun DIR K [--bag BAGDIR] [--json]
     flexsat campaign report DIR [--json]
 
-Bad input (spec, directory) is one line on stderr with exit status 2, before any run. An interrupted run
-(Ctrl-C, exit 130) keeps every finished run; the same command resumes.
+Bad input (spec, directory: any file not bound to its campaign, or damaged) is one line on stderr with exit
+status 2, before any run. An interrupted run (Ctrl-C, exit 130) keeps every finished run; the same command
+resumes.
 """
 from __future__ import annotations
 
@@ -16,9 +17,11 @@ import time
 
 import yaml
 
-from . import engine, figures, spec as specmod, store as storemod, summary as summod
+from ...model.config import period_ns
+from . import engine, figures, silsample, spec as specmod, store as storemod, summary as summod
 
 EXIT_USAGE, EXIT_INTERRUPTED = 2, 130
+CHUNK = 10_000      # runs prepared and handed to the engine at once: memory does not grow with the run count
 
 
 def package_version() -> str:
@@ -49,6 +52,16 @@ def archived_spec(store) -> specmod.Spec:
 def info_for(spec: specmod.Spec) -> dict:
     return {'metrics': engine.metric_names(spec.base_values()), 'requirements': spec.requirements,
             'settling_band': spec.settling_band, 'retain_points': spec.retain_points}
+
+
+def row_columns(spec: specmod.Spec, info: dict) -> list[str]:
+    """The columns of every row of the campaign, in order: those of the engine's row of a one-sample run
+    (two retained points: retain_points is checked later, with the memory)."""
+    base = spec.base_values()
+    one = dict(base, duration=period_ns(base['rate_hz']) * 1e-9)
+    engine.pin_blas()
+    [(row, _)] = engine.fly([(0, specmod.run_seed(spec.seed, 0), one)], dict(info, retain_points=2))
+    return list(row)
 
 
 class Bar:
@@ -91,14 +104,13 @@ def finish(store, spec, with_figures: bool = True) -> tuple[dict, list[str]]:
 
 def _cmd_run(a) -> int:
     spec = load_spec(a.spec)
-    with open(a.spec) as f:
-        text = f.read()
-    store = storemod.CampaignDir.create_or_resume(a.out, spec, text, package_version())
-    done = store.done()
-    items = [(i, *spec.run_values(i)) for i in range(spec.runs) if i not in done]
     info = info_for(spec)
+    columns = row_columns(spec, info)
+    specmod.check_memory(spec, len(columns))
+    store = storemod.CampaignDir.create_or_resume(a.out, spec, columns, package_version())
+    done = store.done()
+    todo = [i for i in range(spec.runs) if i not in done]
     workers = a.workers or engine.default_workers()
-    tasks = engine.batches(items, workers, a.batch)
     failures = sum(r['status'] != 'ok' for r in store.rows())
     bar = Bar(spec.runs, len(done), failures, quiet=a.json and not sys.stderr.isatty())
 
@@ -109,10 +121,13 @@ def _cmd_run(a) -> int:
 
     t0 = time.monotonic()
     try:
-        if a.scheduler:
-            engine.run_dask(tasks, info, a.scheduler, on_done)
-        else:
-            engine.run_local(tasks, info, workers, on_done)
+        for start in range(0, len(todo), CHUNK):
+            items = [(i, *spec.run_values(i)) for i in todo[start:start + CHUNK]]
+            tasks = engine.batches(items, workers, a.batch)
+            if a.scheduler:
+                engine.run_dask(tasks, info, a.scheduler, on_done)
+            else:
+                engine.run_local(tasks, info, workers, on_done)
     except KeyboardInterrupt:
         bar.close()
         print(f'\nflexsat campaign: interrupted; {len(store.done())} of {spec.runs} runs finished and kept '
@@ -127,16 +142,16 @@ def _cmd_run(a) -> int:
     wall = time.monotonic() - t0
     s, _ = finish(store, spec, not a.no_figures)
     if a.sil:
-        from . import silsample
-        s['sil'] = silsample.fly_sample(store, spec, a.sil, info, progress=None if a.json else sys.stderr)
+        s['sil'] = silsample.fly_sample(store, spec, a.sil, info,
+                                        progress=None if a.json else sys.stderr)
         store.write_json('summary.json', s)
-    s.update(out=a.out, wall_time=wall, runs_flown_now=len(items),
+    s.update(out=a.out, wall_time=wall, runs_flown_now=len(todo),
              engine='dask ' + a.scheduler if a.scheduler else f'local, {workers} workers')
     if a.json:
         print(json.dumps(storemod.strict_json(s)))
     else:
         print(summod.text(s, spec.name))
-        print(f'{len(items)} runs flown in {wall:.1f} s ({s["engine"]}); tables, summary.json and figures in '
+        print(f'{len(todo)} runs flown in {wall:.1f} s ({s["engine"]}); tables, summary.json and figures in '
               f'{a.out}')
         if 'sil' in s:
             print(silsample.text(s['sil']))
@@ -156,7 +171,6 @@ def _cmd_report(a) -> int:
 
 
 def _cmd_rerun(a) -> int:
-    from . import silsample
     store = storemod.CampaignDir.open(a.dir)
     spec = archived_spec(store)
     rows = {r['index']: r for r in store.rows()}

@@ -19,7 +19,7 @@ from multiprocessing import get_context
 import numpy as np
 
 from .. import report
-from ...model.loop import APPLIED, Batch, Diverged, run_batch, simulate
+from ...model.loop import APPLIED, Batch, Diverged, record_bytes, run_batch, simulate
 from ...model.config import num_samples, period_ns
 
 MEMORY_PER_CHUNK = 64e6     # bytes of full-rate records of the runs a task flies together
@@ -102,12 +102,6 @@ def _check_blas() -> None:
     if threads != '1':
         raise EngineError('campaign workers must start with OMP_NUM_THREADS=1 (single-threaded BLAS, so '
                           f'every engine computes the same numbers); this one has {threads!r}')
-
-
-def record_bytes(values: dict) -> int:
-    """Memory of one run's full-rate records (loop.run_batch), from its values."""
-    T = period_ns(values['rate_hz'])
-    return (num_samples(T, values['duration']) + 1) * (2 * values['num_modes'] + 13) * 8
 
 
 def fly(items: list, info: dict) -> list:
