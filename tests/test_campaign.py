@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from flexsat_ros import params
 from flexsat_ros.model.loop import simulate
 from flexsat_ros.tools import cli
 from flexsat_ros.tools.campaign import engine, store, summary
@@ -288,3 +289,11 @@ def test_interrupted_campaign_resumes_through_lost_workers_to_the_same_table(flo
     now = rows_on_disk(out)
     assert all(now[name] == untouched[name] for name in untouched)
     assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)     # as if never stopped
+
+
+def test_tasks_move_the_progress_bar_by_at_most_two_percent():
+    values = params.resolve(str(REPO / 'config' / 'A1.yaml'))
+    for runs, workers in ((1000, 2), (37, 2), (10_000, 3), (3, 2)):
+        tasks = engine.batches([(i, i, values) for i in range(runs)], workers)
+        assert sorted(i for t in tasks for i, _, _ in t) == list(range(runs))
+        assert max(map(len, tasks)) <= max(1, int(engine.PROGRESS_STEP * runs)), (runs, workers)

@@ -52,7 +52,7 @@ def test_every_row_and_trajectory_names_its_campaign_run_and_seed(flown):
         entry = json.loads((out / 'rows' / f'{r["index"]:06d}.json').read_text())
         assert entry['campaign'] == manifest['digest'] and entry['row']['index'] == r['index']
         assert entry['row']['seed'] == specmod.run_seed(5, r['index']) == r['seed']
-        assert entry['trajectory'] == (r['status'] != 'diverged')
+        assert entry['trajectory'] == (r['status'] != 'error')       # a diverged run's: up to its divergence
         if entry['trajectory']:
             with np.load(out / 'traj' / f'{r["index"]:06d}.npz') as z:
                 assert (str(z['campaign']), int(z['index']), int(z['seed'])) == (manifest['digest'], r['index'],
@@ -91,13 +91,10 @@ def plant_misnamed_traj(out, other):
     return 'traj/000004.npz', 'holds run 1, not run 4'
 
 
-def plant_traj_of_diverged_run(out, other):
-    """A trajectory bound to the diverged run (its digest, index and seed), which kept none."""
-    with np.load(out / 'traj' / '000001.npz') as z:
-        forged = dict({k: z[k] for k in z.files}, index=np.int64(DIVERGED),
-                      seed=np.int64(specmod.run_seed(5, DIVERGED)))
-    np.savez(out / 'traj' / f'{DIVERGED:06d}.npz', **forged)
-    return f'traj/{DIVERGED:06d}.npz', f'run {DIVERGED} (diverged) kept no trajectory'
+def plant_missing_traj_of_diverged_run(out, other):
+    """The diverged run's trajectory (up to its divergence) taken away: its row says it was kept."""
+    (out / 'traj' / f'{DIVERGED:06d}.npz').unlink()
+    return f'traj/{DIVERGED:06d}.npz', f'rows/{DIVERGED:06d}.json says it was kept'
 
 
 def plant_truncated_traj(out, other):
@@ -167,7 +164,7 @@ def old_format(out, other):
 
 @pytest.mark.parametrize('plant', [
     plant_extra_row, plant_foreign_row, plant_foreign_traj, plant_misnamed_row, plant_duplicated_row,
-    plant_misnamed_traj, plant_traj_of_diverged_run, plant_truncated_traj, plant_traj_without_tip,
+    plant_misnamed_traj, plant_missing_traj_of_diverged_run, plant_truncated_traj, plant_traj_without_tip,
     plant_bad_json_row, plant_row_without_a_column, plant_row_of_another_seed, remove_kept_traj,
     plant_garbage_csv, plant_other_parquet, edit_spec_copy, old_format])
 def test_a_hostile_file_is_one_line_naming_it_and_nothing_is_overwritten(flown, tmp_path, capsys, plant):

@@ -54,6 +54,7 @@ class Diverged:
     t: float
     reason: str
     error: ValueError        # what simulate raises for it
+    flown: LoopResult | None = None     # the run up to the last sample it completed
 
 
 # Every parameter the loop uses, read back from the objects it built (plant, law, generator); a parameter
@@ -214,11 +215,15 @@ def run_batch(batch: Batch) -> list:
     tips = batch.plant[7]
     out = []
     for i in range(R):
+        n = int(stop[i, 2]) if stop[i, 0] else K     # samples completed
+        tip = X[i, :n + 1, 1:N + 1] @ tips[i]
+        r = LoopResult(t[:n + 1], X[i, :n + 1], v[i, :n + 1], u[i, :n], e[i, :n], ky[i, :n], U[i, :n],
+                       sat[i, :n], tip, N, batch.values[i])
         if stop[i, 0]:
-            out.append(batch.reason(i, stop[i]))
-            continue
-        tip = X[i, :, 1:N + 1] @ tips[i]
-        out.append(LoopResult(t, X[i], v[i], u[i], e[i], ky[i], U[i], sat[i], tip, N, batch.values[i]))
+            d = batch.reason(i, stop[i])
+            d.flown = r
+            r = d
+        out.append(r)
     return out
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
 
 import yaml
@@ -65,7 +66,8 @@ def row_columns(spec: specmod.Spec, info: dict) -> list[str]:
 
 
 class Bar:
-    """Runs done, failures so far and the ETA (tqdm on stderr)."""
+    """Runs done, failures so far and the ETA (tqdm on stderr), drawn again at least every second; tasks of
+    at most engine.PROGRESS_STEP of the runs move it in steps of at most 2 %."""
 
     def __init__(self, total: int, done: int, failures: int, quiet: bool):
         from tqdm import tqdm
@@ -73,6 +75,13 @@ class Bar:
         self.bar = tqdm(total=total, initial=done, unit='run', file=sys.stderr, disable=quiet,
                         dynamic_ncols=True, desc='campaign')
         self.bar.set_postfix(failures=failures)
+        self._closed = threading.Event()
+        self._redraw = threading.Thread(target=self._every_second, daemon=True)
+        self._redraw.start()
+
+    def _every_second(self) -> None:
+        while not self._closed.wait(1.0):
+            self.bar.refresh()
 
     def update(self, rows: list[dict]) -> None:
         self.failures += sum(r['status'] != 'ok' for r in rows)
@@ -80,6 +89,9 @@ class Bar:
         self.bar.update(len(rows))
 
     def close(self) -> None:
+        if not self._closed.is_set():
+            self._closed.set()
+            self._redraw.join()
         self.bar.close()
 
 

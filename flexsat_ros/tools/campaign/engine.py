@@ -24,6 +24,7 @@ from ...model.config import num_samples, period_ns
 
 MEMORY_PER_CHUNK = 64e6     # bytes of full-rate records of the runs a task flies together
 MAX_BATCH = 256             # runs per task: fewer tasks cost less to schedule, more balance the workers
+PROGRESS_STEP = 0.02        # a task holds at most this fraction of the campaign: the progress bar's step
 RESTARTS = 3                # times a broken local pool is rebuilt before giving up
 # BLAS thread count changes the round-off of the model's matrix exponentials, so every run is flown with
 # single-threaded BLAS (set before a worker starts; Dask's nanny sets the same by default): the table is
@@ -123,8 +124,9 @@ def fly(items: list, info: dict) -> list:
         results = run_batch(batch)
         for i, ((index, seed, _), r) in enumerate(zip(items, results)):
             applied = batch.applied_values(i)
-            if isinstance(r, Diverged):
-                out.append((_row(index, seed, applied, {}, info, 'diverged', r.reason, r.t), None))
+            if isinstance(r, Diverged):        # its trajectory up to the divergence is kept
+                out.append((_row(index, seed, applied, {}, info, 'diverged', r.reason, r.t),
+                            decimated(r.flown, info['retain_points'])))
                 continue
             m = run_metrics(r, info['settling_band'])
             out.append((_row(index, seed, applied, m, info, 'ok'), decimated(r, info['retain_points'])))
@@ -132,19 +134,19 @@ def fly(items: list, info: dict) -> list:
 
 
 def batches(items: list, workers: int, batch_size: int | None = None) -> list[list]:
-    """Group runs by (N, T, K) and cut each group into tasks of at most ``batch_size`` runs (default: the
-    fewest tasks within MAX_BATCH, in a multiple of ``workers`` of even size, so every worker finishes at
-    about the same time)."""
+    """Group runs by (N, T, K) and cut each group into tasks of at most ``batch_size`` runs (default: at most
+    MAX_BATCH and PROGRESS_STEP of all the runs, in a multiple of ``workers`` of even size, so every worker
+    finishes at about the same time)."""
     groups: dict = {}
     for item in items:
         v = item[2]
         T = period_ns(v['rate_hz'])
         groups.setdefault((v['num_modes'], T, num_samples(T, v['duration'])), []).append(item)
-    out = []
+    out, cap = [], max(1, min(MAX_BATCH, int(PROGRESS_STEP * len(items))))
     for group in groups.values():
         size = batch_size
         if not size:
-            rounds = math.ceil(len(group) / (workers * MAX_BATCH))
+            rounds = math.ceil(len(group) / (workers * cap))
             size = math.ceil(len(group) / (workers * rounds))
         out += [group[i:i + size] for i in range(0, len(group), size)]
     return out
