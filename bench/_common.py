@@ -170,13 +170,14 @@ def baseline_tree(dest: str, commit: str = BASELINE) -> Path:
     return out
 
 
-def run_baseline(tree: Path, code: str, timeout: float = 1800.0) -> dict:
-    """Run ``code`` (Python printing one JSON line last) against the baseline tree; its JSON."""
+def run_in(tree: Path, code: str, timeout: float = 1800.0) -> dict:
+    """Run ``code`` (Python printing one JSON line last) in a process of its own on the package in ``tree``
+    (the baseline's, or this checkout's); its JSON."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     out = subprocess.run([sys.executable, '-c', code], cwd=tree, env=env, capture_output=True, text=True,
                          timeout=timeout)
     if out.returncode:
-        raise RuntimeError(f'baseline {tree.name} failed: {out.stderr.strip().splitlines()[-1:]}')
+        raise RuntimeError(f'{tree.name} failed: {out.stderr.strip().splitlines()[-1:]}')
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 

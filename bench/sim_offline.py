@@ -8,6 +8,8 @@ Basilisk in the same command, and the exponential integrator against scipy's LSO
    code before the one engine) in a subprocess of this command: speed-up = its wall / ours.
    Basilisk anchor (bench/basilisk_hinged.py, if Basilisk is installed): hub + 2 hinged panels, RK4 at the
    same rate and duration; ratio = its wall / ours at N = 5.
+   Realtime plant step: PlantModel.update_binned of a period with one torque arriving in it (two intervals,
+   as the realtime plant node integrates it) at N = 5, p50 / p99 over 20,000 periods; the baseline's too.
 2. Accuracy: the loop's torques u_k (piecewise constant over each period) are replayed open loop through
    (a) PlantIntegrator.advance (what the loop uses), (b) solve_ivp(LSODA) on the full rhs
    Spacecraft.rhs, one call per period with u_k held, at a ladder of tolerances, against (c) a tight
@@ -19,7 +21,7 @@ Basilisk in the same command, and the exponential integrator against scipy's LSO
     python bench/sim_offline.py --quick        # tiny case (the test)
 
 Targets: at N = 5 >= 10x the baseline and >= 10x Basilisk; N = 50 costs <= 10x N = 5; absolute (this
-2-core machine) >= 3000x real time at N = 5. Prints a table, updates bench/results.md (unless --no-write)
+2-core machine) >= 3000x real time at N = 5; realtime plant step p99 <= 50 us at N = 5. Prints a table, updates bench/results.md (unless --no-write)
 and ends with one JSON line.
 """
 from __future__ import annotations
@@ -48,6 +50,30 @@ from flexsat_ros.model.plant import PlantModel
 TARGET_RTF_N5 = 3000.0
 TARGET_COST_N50_OVER_N5 = 10.0
 TARGET_SPEEDUP = 10.0           # over the baseline, and over Basilisk
+TARGET_STEP_P99_US = 50.0
+# PlantModel.update_binned over PERIODS periods with a torque arriving 40 % into each (HOLD_BINS = 10).
+STEP_CODE = '''
+import json, time
+import numpy as np
+from flexsat_ros import params
+from flexsat_ros.model.config import plant_config
+try:
+    from flexsat_ros.model.plant import PlantModel
+except ImportError:                 # the baseline kept it in loop.py
+    from flexsat_ros.model.loop import PlantModel
+plant = PlantModel(plant_config(params.resolve(%(params_file)r, ['num_modes:=5'])))
+for r in range(1, 10):
+    plant.binned(r, 10)
+bins, ns = [0.0] * 4 + [0.5] * 6, []
+for k in range(%(periods)d):
+    if k %% 1000 == 0:
+        plant.reset()
+    t0 = time.perf_counter_ns()
+    plant.update_binned(plant.t_ns, bins)
+    ns.append(time.perf_counter_ns() - t0)
+us = np.array(ns[100:]) / 1e3
+print(json.dumps({'p50_us': float(np.percentile(us, 50)), 'p99_us': float(np.percentile(us, 99))}))
+'''
 BASELINE_CODE = '''
 import json, statistics, time
 from flexsat_ros import params
@@ -181,10 +207,16 @@ def main(argv=None) -> int:
     n_lo, n_hi = min(Ns), max(Ns)
     cost = runs[n_hi]['wall_s'] / runs[n_lo]['wall_s']
     print(f'cost N = {n_hi} / N = {n_lo}: {cost:.2f}', flush=True)
+    params_file = str(Path(a.params_file).resolve())
+    step_code = STEP_CODE % {'params_file': params_file, 'periods': 2000 if a.quick else 20000}
     with tempfile.TemporaryDirectory() as tmp:
-        old = c.run_baseline(c.baseline_tree(tmp), BASELINE_CODE % {
-            'modes': Ns, 'params_file': str(Path(a.params_file).resolve()), 'duration': a.duration,
-            'repeat': a.repeat})
+        tree = c.baseline_tree(tmp)
+        old = c.run_in(tree, BASELINE_CODE % {'modes': Ns, 'params_file': params_file,
+                                                    'duration': a.duration, 'repeat': a.repeat})
+        old_step = c.run_in(tree, step_code)
+    step = c.run_in(c.REPO, step_code)
+    print(f"realtime plant step (two intervals, N = 5): p50 {step['p50_us']:.1f} us, p99 {step['p99_us']:.1f} us; "
+          f"baseline p50 {old_step['p50_us']:.1f} us, p99 {old_step['p99_us']:.1f} us", flush=True)
     speedup = {N: old[str(N)] / r['wall_s'] for N, r in runs.items()}
     print('baseline ' + c.BASELINE + ': ' + ', '.join(f'N = {N}: {old[str(N)] * 1e3:.0f} ms ({speedup[N]:.1f}x ours)'
                                                      for N in Ns), flush=True)
@@ -220,9 +252,12 @@ def main(argv=None) -> int:
            'met_speedup': speedup[n_lo] >= TARGET_SPEEDUP,
            'basilisk_ms': c.rnd(bsk['wall_s'] * 1e3, 1) if bsk else None, 'basilisk_over_ours': c.rnd(bsk_ratio, 2),
            'met_basilisk': (bsk_ratio >= TARGET_SPEEDUP) if bsk else None,
+           'step_p50_us': c.rnd(step['p50_us'], 1), 'step_p99_us': c.rnd(step['p99_us'], 1),
+           'baseline_step_p50_us': c.rnd(old_step['p50_us'], 1), 'baseline_step_p99_us': c.rnd(old_step['p99_us'], 1),
+           'target_step_p99_us': TARGET_STEP_P99_US, 'met_step': step['p99_us'] <= TARGET_STEP_P99_US,
            'load_avg_end': c.load_avg()}
     fig['met'] = (bool(fig['met_rtf_N5']) and fig['met_cost_ratio'] and fig['met_speedup']
-                  and fig['met_basilisk'] is not False)
+                  and fig['met_basilisk'] is not False and fig['met_step'])
     if not a.no_write:
         rows = [[N, r['wall_s'] * 1e3, r['us_per_step'], r['rtf'], r['rtf_best'], r['setup_ms'], old[str(N)] * 1e3,
                  speedup[N]] for N, r in runs.items()]
@@ -236,7 +271,9 @@ def main(argv=None) -> int:
                 + (f"Basilisk {bsk['basilisk_version']} (hub + 2 hinged panels, RK4, {bsk['torque']}): "
                    f"{bsk['wall_s'] * 1e3:.0f} ms = {bsk_ratio:.1f}x ours (target >= {TARGET_SPEEDUP:g}); "
                    if bsk else 'Basilisk not installed (pip install bsk): no anchor; ')
-                + f"RTF at N = 5 target >= {TARGET_RTF_N5:g}. All targets: " + ('met' if fig['met'] else 'not met')
+                + f"RTF at N = 5 target >= {TARGET_RTF_N5:g}; realtime plant step (a period of two intervals, "
+                f"N = 5) p50 {step['p50_us']:.1f} us, p99 {step['p99_us']:.1f} us (target <= {TARGET_STEP_P99_US:g}; "
+                f"baseline p99 {old_step['p99_us']:.1f} us). All targets: " + ('met' if fig['met'] else 'not met')
                 + '.\n\n'
                 f"Accuracy, first {a.horizon:g} s ({acc['periods']} periods, N = {n_lo}), torques of the loop held per "
                 f"period, against Radau (rtol 1e-11, atol 1e-13): ours (PlantIntegrator) err psi "

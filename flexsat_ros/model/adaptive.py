@@ -67,6 +67,14 @@ class ControlOutput:
 
 
 @kernel
+def _carried(theta, drive, a, sigma, dt):
+    """theta' = -a (drive + sigma theta) over dt, drive held: exact, phi1(z) = expm1(z) / z."""
+    z = -a * sigma * dt
+    phi1 = math.expm1(z) / z if z != 0.0 else 1.0
+    return theta + -a * (drive + sigma * theta) * dt * phi1
+
+
+@kernel
 def sample(theta, last, weights, sigma, lam, limit, dt, adapt, psi, psi_dot, v, out):
     """One sample of the law, in place: theta = [ky_hat, U_hat] carried over dt with last = (e, v) of the
     previous sample when ``adapt``, then the control. out = [u, u_unlimited, e, saturated]; last becomes
@@ -78,16 +86,12 @@ def sample(theta, last, weights, sigma, lam, limit, dt, adapt, psi, psi_dot, v, 
     t0, t1, t2, t3 = theta[0], theta[1], theta[2], theta[3]
     if adapt:
         e_prev = last[0]
-        new = np.empty(4)
-        for i in range(4):
-            drive = e_prev * e_prev if i == 0 else e_prev * last[i]
-            a = weights[i]
-            z = -a * sigma * dt
-            # theta' = -a (drive + sigma theta): exact with drive held, phi1(z) = expm1(z)/z.
-            phi1 = math.expm1(z) / z if z != 0.0 else 1.0
-            new[i] = theta[i] + -a * (drive + sigma * theta[i]) * dt * phi1
-        if math.isfinite(new[0]) and math.isfinite(new[1]) and math.isfinite(new[2]) and math.isfinite(new[3]):
-            theta[:] = new
+        n0 = _carried(t0, e_prev * e_prev, weights[0], sigma, dt)
+        n1 = _carried(t1, e_prev * last[1], weights[1], sigma, dt)
+        n2 = _carried(t2, e_prev * last[2], weights[2], sigma, dt)
+        n3 = _carried(t3, e_prev * last[3], weights[3], sigma, dt)
+        if math.isfinite(n0) and math.isfinite(n1) and math.isfinite(n2) and math.isfinite(n3):
+            theta[0], theta[1], theta[2], theta[3] = n0, n1, n2, n3
         else:
             status = REFUSED
     u_free = theta[0] * e + theta[1] * v[0] + theta[2] * v[1] + theta[3] * v[2]

@@ -100,32 +100,37 @@ def fly(K, dt, WT, VT, substeps, split, Mpp, L, c, tip, tip_bound, act_limit, qu
     sat[r]. A stopped run has stop[r] = [LAW or PLANT, the part's outcome, sample k, e or the tip deflection,
     ky_hat]; its records end at k."""
     R, n_X = X.shape[0], X.shape[2]
-    buf, mid = np.empty(work_size(Mpp.shape[1])), np.empty(n_X)
+    N = Mpp.shape[1]
+    buf, mid = np.empty(work_size(N)), np.empty(n_X)
     out, info, last, theta = np.zeros(4), np.zeros(3), np.zeros(4), np.zeros(4)
     for r in range(R):
-        X[r, 0, :] = X0[r]
-        v[r, 0, :] = v0[r]
+        # Run r's arrays taken once: a view made per sample would cost more than the sample's arithmetic.
+        WTr, VTr, sub, Mr, Lr, cr, tr = WT[r], VT[r], substeps[r], Mpp[r], L[r], c[r], tip[r]
+        Xr, vr, wr, Pr, nr = X[r], v[r], weights[r], Phi_v[r], noise[r]
+        Xr[0, :] = X0[r]
+        vr[0, :] = v0[r]
         theta[:] = theta0[r]
         queue = np.zeros(queue_len[r])
         for k in range(K):
+            vk = vr[k]
             if k:
-                propagate(Phi_v[r], v[r, k - 1], v[r, k])
-            Xk = X[r, k]
-            status = sample(theta, last, weights[r], sigma[r], lam[r], limit[r], dt, k > 0 and adapt[r], Xk[0],
-                            Xk[Mpp.shape[1] + 1], v[r, k], out)
+                propagate(Pr, vr[k - 1], vk)
+            Xk = Xr[k]
+            status = sample(theta, last, wr, sigma[r], lam[r], limit[r], dt, k > 0 and adapt[r], Xk[0], Xk[N + 1], vk,
+                            out)
             if status == BAD_ERROR or status == BAD_TORQUE:
                 stop[r, 0], stop[r, 1], stop[r, 2], stop[r, 3], stop[r, 4] = LAW, status, k, out[2], theta[0]
                 break
             u[r, k], e[r, k], sat[r, k] = out[0], out[2], out[3] != 0.0
             ky[r, k] = theta[0]
             U[r, k, 0], U[r, k, 1], U[r, k, 2] = theta[1], theta[2], theta[3]
-            status = period(WT[r], VT[r], substeps[r], split[r], Mpp[r], L[r], c[r], tip[r], tip_bound[r],
-                            act_limit[r], Xk, queue, out[0], noise[r, k], buf, mid, X[r, k + 1], info)
+            status = period(WTr, VTr, sub, split[r], Mr, Lr, cr, tr, tip_bound[r], act_limit[r], Xk, queue, out[0],
+                            nr[k], buf, mid, Xr[k + 1], info)
             if status != OK:
                 stop[r, 0], stop[r, 1], stop[r, 2], stop[r, 3] = PLANT, status, k, info[0]
                 break
         if stop[r, 0] == 0.0:
-            propagate(Phi_v[r], v[r, K - 1], v[r, K])
+            propagate(Pr, vr[K - 1], vr[K])
 
 
 class Batch:
