@@ -5,6 +5,7 @@ One set of node processes serves the module (started together, so their start-up
     /gain/controller                  driven sample by sample by the test playing plant and reference
     /slew/reference                   driven by /slew/clock ticks from the test
 """
+import copy
 import time
 from pathlib import Path
 
@@ -229,8 +230,7 @@ def test_gain_change_and_reset_show_in_the_next_torque(ros, nodes):
         for k in range(n):
             event = events.get(k)
             if event is not None:    # what the torque would be without the change
-                shadow = AdaptiveLaw(config.LawConfig(law.gains, law.cfg.ky_hat_initial, law.cfg.U_hat_initial))
-                shadow.ky_hat, shadow.U_hat, shadow._last = law.ky_hat, list(law.U_hat), law._last
+                shadow = copy.deepcopy(law)
                 u_without = shadow.update(k * T, psi[k], psi_dot[k], v_all[k]).u
             if event == 'reset':
                 resp = ros.call(Trigger, f'{ns}/controller/reset_estimates', Trigger.Request())
