@@ -144,12 +144,12 @@ def accuracy(values: dict, horizon: float, rtols) -> dict:
     sc, T, N = plant.sc, plant.T_ns * 1e-9, plant.sc.N
     torques = [float(u) for u in res.u]
     X0 = plant.X.copy()
-    # (a) ours, open loop with the same torques (A1: no disturbance, w = 0)
+    # (a) ours, open loop with the same torques, period by period as the lockstep plant node steps it
     t0 = time.perf_counter()
-    X, ours = X0, np.empty((len(torques), X0.size))
+    ours = np.empty((len(torques), X0.size))
     for k, u in enumerate(torques):
-        X = plant.integrator.advance(X, u, 0.0)
-        ours[k] = X
+        plant.update(plant.t_ns, u)
+        ours[k] = plant.X
     t_ours = time.perf_counter() - t0
     assert np.array_equal(ours[-1], res.X[-1]), 'open-loop replay differs from the loop'
     # (c) reference

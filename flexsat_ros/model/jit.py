@@ -1,9 +1,12 @@
 """Compilation of the model's kernels with numba (docs/engine.md says why numba and what it costs).
 
 A kernel is plain Python over numpy arrays; ``kernel`` compiles it on first call, with IEEE semantics
-(no fast-math: no reassociation, no fused multiply-add), so a kernel called alone and the same kernel
-inlined into the whole-run loop give the same numbers bit for bit. Division follows numpy (x / 0 is inf or
-nan, never an exception): a diverging run is stopped by the model's checks, not by the compiler's.
+(no fast-math: no reassociation, no fused multiply-add). The kernels the lockstep nodes call give the
+whole-run loop's numbers bit for bit (tests/test_engine.py). That holds per call site, not for any kernel
+anywhere: LLVM may compile a kernel inlined into another differently (``advance`` called alone and inside
+``period`` differ by an ulp in a few % of periods), so exactness is claimed for, and tested on, the calls
+the nodes make. Division follows numpy (x / 0 is inf or nan, never an exception): a diverging run is stopped
+by the model's checks, not by the compiler's.
 
 Compiled code is cached next to the sources, else in the user's cache directory (numba's own locators, or
 NUMBA_CACHE_DIR); where neither is writable (a read-only install without a home) kernels compile in

@@ -1,14 +1,24 @@
 """The campaign summary from its rows alone: success rate with its Clopper-Pearson 95 % interval, outcome
 counts, pass rate per requirement, worst runs by each metric, and the parameters most correlated with
-failure."""
+failure. Also the unit of every table column (parameters from the parameter table, metrics here)."""
 from __future__ import annotations
 
 import math
 
 import numpy as np
-from scipy import stats
+from scipy.special import betaincinv      # the beta quantile; scipy.stats costs ~0.5 s to import
+
+from ...params import BY_NAME
 
 WORST = 3          # runs listed per metric
+# Units of the metrics (tools/report.metrics, flattened, and settling_time) and of diverged_time; a metric
+# that is the final value of a parameter's quantity takes that parameter's unit from the table.
+METRIC_UNITS = {'max_abs_torque': 'N m', 'max_abs_tip_deflection': 'm', 'max_abs_deflection_at_Lb': 'm',
+                'max_abs_tracking_error': 'rad/s', 'max_abs_pitch_error': 'rad', 'max_abs_pitch_error_deg': 'deg',
+                'final_time': BY_NAME['duration'].unit, 'final_pitch': BY_NAME['target_pitch'].unit,
+                'final_pitch_error_deg': 'deg', 'final_tip_deflection': 'm',
+                'ky_hat_final': BY_NAME['ky_hat_initial'].unit, 'U_hat_final': BY_NAME['U_hat_initial'].unit,
+                'samples': '-', 'settling_time': 's', 'diverged_time': 's'}
 
 
 def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
@@ -16,13 +26,20 @@ def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
     if n == 0:
         return 0.0, 1.0
     a = 1.0 - level
-    lo = 0.0 if k == 0 else float(stats.beta.ppf(a / 2, k, n - k + 1))
-    hi = 1.0 if k == n else float(stats.beta.ppf(1 - a / 2, k + 1, n - k))
+    lo = 0.0 if k == 0 else float(betaincinv(k, n - k + 1, a / 2))
+    hi = 1.0 if k == n else float(betaincinv(k + 1, n - k, 1 - a / 2))
     return lo, hi
 
 
 def _numeric(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def unit(column: str) -> str | None:
+    """The unit of a table column ('-': dimensionless; None: not known): a parameter's from the parameter
+    table, a metric's from METRIC_UNITS; a list element (Gamma[0], U_hat_final[1]) has its list's."""
+    base = column.split('[')[0]
+    return BY_NAME[base].unit if base in BY_NAME else METRIC_UNITS.get(base)
 
 
 def metric_columns(rows: list[dict], metrics: list[str]) -> list[str]:
@@ -73,6 +90,15 @@ def failure_correlation(rows: list[dict], dispersed: list[str]) -> list[dict]:
     return sorted(out, key=lambda d: -abs(d.get('correlation') or 0.0))
 
 
+def failure_axes(rows: list[dict], dispersed: list[str], n: int | None = 2) -> list[tuple[str, float | None]]:
+    """The n (None: all) numeric dispersed parameters that vary over the runs, most correlated with failure
+    first (as failure_correlation orders them), each with its correlation (None when no run failed or all
+    did): the failure map's axes, the scatter's columns."""
+    corr = [d for d in failure_correlation(rows, dispersed) if 'correlation' in d]
+    varying = set(metric_columns(rows, [d['parameter'] for d in corr]))
+    return [(d['parameter'], d['correlation']) for d in corr if d['parameter'] in varying][:n]
+
+
 def summarize(rows: list[dict], metrics: list[str], requirements, dispersed: list[str], runs: int) -> dict:
     n = len(rows)
     ok = sum(r['status'] == 'ok' for r in rows)
@@ -109,6 +135,6 @@ def text(s: dict, name: str) -> str:
         lines.append('parameters most correlated with failure: '
                      + ', '.join(f'{c["parameter"]} ({c["correlation"]:+.2f})' for c in corr[:5]))
     for d in s['diverged'][:10]:
-        lines.append(f'  run {d["index"]}: {d["reason"]}' + ('' if d['time'] is None or math.isnan(d['time'])
-                                                             else f' at t = {d["time"]:g} s'))
+        said = d['time'] is None or math.isnan(d['time']) or 'at t = ' in d['reason']   # no time, or in the reason
+        lines.append(f'  run {d["index"]}: {d["reason"]}' + ('' if said else f' at t = {d["time"]:g} s'))
     return '\n'.join(lines)
