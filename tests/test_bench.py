@@ -45,6 +45,7 @@ def test_realtime():
 def test_sim_offline():
     fig = run_bench('sim_offline.py', '--quick', '--no-write')
     assert fig['rtf_N5'] > 0 and fig['cost_N50_over_N5'] > 0 and 'met' in fig
+    assert fig['speedup_N5'] > 0 and fig['baseline_step_p99_us'] > 0 and fig['step_p99_us'] > 0  # baseline flown
 
 
 def test_recorder_rate():
