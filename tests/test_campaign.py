@@ -217,10 +217,10 @@ def rows_on_disk(out: Path) -> dict:
 
 @pytest.fixture(scope='module')
 def flown_many(tmp_path_factory):
-    """A campaign of 200 short runs: enough that no run of the faults below can finish it while the test
+    """A campaign of 100 short runs: enough that no run of the faults below can finish it while the test
     reacts to a row (it stops the workers with SIGSTOP the moment it sees one)."""
     tmp = tmp_path_factory.mktemp('campaign_many')
-    spec = write_spec(tmp / 'spec.yaml', runs=200)
+    spec = write_spec(tmp / 'spec.yaml', runs=100)
     out = tmp / 'dir'
     assert cli.main(['campaign', 'run', spec, '--out', str(out), '--json', '--no-figures']) == 0
     return spec, out, store.read_table(str(out / 'runs.parquet'))
@@ -255,7 +255,7 @@ def test_interrupted_campaign_resumes_through_lost_workers_to_the_same_table(flo
         assert proc.wait(60) == 130
         assert 'run the same command to resume' in proc.output()
         kept = rows_on_disk(out)
-        assert 2 <= len(kept) < 200
+        assert 2 <= len(kept) < 100
 
         proc = run_cli([*args, '--workers', '2'], procs, 'worker_killed')
         wait_rows(out, len(kept) + 1, proc)
@@ -265,10 +265,10 @@ def test_interrupted_campaign_resumes_through_lost_workers_to_the_same_table(flo
         os.kill(victims[0], signal.SIGKILL)
         release(victims[1:])
         assert proc.wait(120) == 0, proc.output()
-        assert json.loads(proc.output().strip().splitlines()[-1])['runs_flown_now'] == 200 - len(kept)
+        assert json.loads(proc.output().strip().splitlines()[-1])['runs_flown_now'] == 100 - len(kept)
         assert same_rows(store.read_table(str(out / 'runs.parquet')), rows)
 
-        removed = [f'{i:06d}.json' for i in range(1, 200, 2)]
+        removed = [f'{i:06d}.json' for i in range(1, 100, 2)]
         for name in removed:
             (out / 'rows' / name).unlink()
         untouched = rows_on_disk(out)

@@ -1,7 +1,8 @@
-"""The pure model: spacecraft, integrator, command generator, adaptive law and the discrete loop.
+"""The pure model: spacecraft, integrator, plant, command generator, adaptive law and the discrete loop.
 
-Plain numpy/scipy, no ROS import; built from the typed configs of model.config. Plant, law and generator
-share one shape: ``reset()`` and ``update(t_ns, ...)`` at integer-nanosecond sample times.
+numpy/scipy, with the per-sample arithmetic in numba kernels (jit.py), no ROS import; built from the typed
+configs of model.config. Plant, law and generator share one shape: ``reset()`` and ``update(t_ns, ...)`` at
+integer-nanosecond sample times.
 """
 
 
