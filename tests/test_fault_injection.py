@@ -131,23 +131,29 @@ def test_extreme_parameters_are_rejected_live(procs, ros, tmp_path):
 def test_reference_killed_and_restarted_mid_run_equals_simulate(procs, ros, tmp_path):
     """A reference SIGKILLed mid-run and started again joins the run at t = 0 (the latched run id): it
     computes the same v(t), the plant waits for the answers (long torque_timeout), and the run still
-    equals simulate()."""
+    equals simulate(). The controller is held (SIGSTOP) from the kill until the new reference has the run
+    id, so the run is mid-way however fast the loop is."""
     ns = '/refkill'
-    values = dict(A1, duration=2.0, torque_timeout=60.0)
+    values = dict(A1, duration=10.0, torque_timeout=60.0)
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
     plant = loop.start_plant(values, 'plant')
     ros.wait_for(lambda: len(loop.torque.by_stamp()) >= 60, 30.0, '60 torques')
+    loop.controller.send_signal(signal.SIGSTOP)
     loop.reference.kill()
     reference2 = procs.start_node('reference', ['--ros-args', '--params-file', loop.params_file,
                                                 '-r', f'__ns:={ns}', '-r', f'/clock:={ns}/clock'],
                                   name='reference-2')
+    try:
+        assert reference2.wait_for_output(': maneuver from t = 0', 30.0)   # the latched run id reached it
+        assert len(loop.torque.by_stamp()) < num_samples(values), 'the run ended before the reference was killed'
+    finally:
+        loop.controller.send_signal(signal.SIGCONT)
     assert wait_exit(plant, 90.0) == 0, plant.output()[-3000:]
     K = num_samples(values)
     ros.wait_for(lambda: len(loop.truth.by_stamp()) >= K + 1, 10.0, 'truth')
     status = node_status(ros, loop.diag, 'plant', ns)
     run = dict(meas=loop.meas, torque=loop.torque, truth=loop.truth, status=status, wall=0.0, K=K)
     compare_with_simulate(run, values, rel_tol=1e-9, label='reference restarted', faults_ok=True)
-    assert reference2.wait_for_output(': maneuver from t = 0', 30.0)   # the latched run id reached it
 
 
 @pytest.mark.parametrize('node', ['plant', 'controller', 'reference'])
