@@ -61,34 +61,13 @@ def test_every_row_and_trajectory_names_its_campaign_run_and_seed(flown):
     assert set(derived['sha256']) == {'runs.parquet', 'runs.csv', 'summary.json'}
 
 
-def plant_extra_row(out, other):
-    shutil.copy(out / 'rows' / '000001.json', out / 'rows' / '000099.json')
-    return 'rows/000099.json', 'run 99 is not a run of this campaign'
-
-
-def plant_foreign_row(out, other):
-    shutil.copy(other / 'rows' / '000003.json', out / 'rows' / '000003.json')
-    return 'rows/000003.json', 'another campaign'
-
-
-def plant_foreign_traj(out, other):
-    shutil.copy(other / 'traj' / '000001.npz', out / 'traj' / '000001.npz')
-    return 'traj/000001.npz', 'another campaign'
-
-
-def plant_misnamed_row(out, other):
-    shutil.copy(out / 'rows' / '000001.json', out / 'rows' / '000002.json')
-    return 'rows/000002.json', 'holds run 1, not run 2 (misnamed)'
-
-
-def plant_duplicated_row(out, other):
-    shutil.copy(out / 'rows' / '000001.json', out / 'rows' / '000001 (copy).json')
-    return 'rows/000001 (copy).json', 'not a file of this campaign'
-
-
-def plant_misnamed_traj(out, other):
-    shutil.copy(out / 'traj' / '000001.npz', out / 'traj' / '000004.npz')
-    return 'traj/000004.npz', 'holds run 1, not run 4'
+def copied(source: str, name: str, words: str, of_other: bool = False):
+    """A hostile case: the file ``source`` (of this campaign, or of the other one) copied in as ``name``."""
+    def plant(out, other):
+        shutil.copy((other if of_other else out) / source, out / name)
+        return name, words
+    plant.__name__ = f'copied {source} -> {name}' + (' (other campaign)' if of_other else '')
+    return plant
 
 
 def plant_missing_traj_of_diverged_run(out, other):
@@ -145,11 +124,6 @@ def plant_garbage_csv(out, other):
     return 'runs.csv', 'not the file flexsat made'
 
 
-def plant_other_parquet(out, other):
-    shutil.copy(other / 'runs.parquet', out / 'runs.parquet')
-    return 'runs.parquet', 'not the file flexsat made'
-
-
 def edit_spec_copy(out, other):
     with open(out / 'spec.yaml', 'a') as f:
         f.write('# edited\n')
@@ -163,10 +137,16 @@ def old_format(out, other):
 
 
 @pytest.mark.parametrize('plant', [
-    plant_extra_row, plant_foreign_row, plant_foreign_traj, plant_misnamed_row, plant_duplicated_row,
-    plant_misnamed_traj, plant_missing_traj_of_diverged_run, plant_truncated_traj, plant_traj_without_tip,
+    copied('rows/000001.json', 'rows/000099.json', 'run 99 is not a run of this campaign'),
+    copied('rows/000003.json', 'rows/000003.json', 'another campaign', of_other=True),
+    copied('traj/000001.npz', 'traj/000001.npz', 'another campaign', of_other=True),
+    copied('rows/000001.json', 'rows/000002.json', 'holds run 1, not run 2 (misnamed)'),
+    copied('rows/000001.json', 'rows/000001 (copy).json', 'not a file of this campaign'),
+    copied('traj/000001.npz', 'traj/000004.npz', 'holds run 1, not run 4'),
+    plant_missing_traj_of_diverged_run, plant_truncated_traj, plant_traj_without_tip,
     plant_bad_json_row, plant_row_without_a_column, plant_row_of_another_seed, remove_kept_traj,
-    plant_garbage_csv, plant_other_parquet, edit_spec_copy, old_format])
+    plant_garbage_csv, copied('runs.parquet', 'runs.parquet', 'not the file flexsat made', of_other=True),
+    edit_spec_copy, old_format], ids=lambda plant: plant.__name__)
 def test_a_hostile_file_is_one_line_naming_it_and_nothing_is_overwritten(flown, tmp_path, capsys, plant):
     spec, out, other, _ = flown
     hostile = tmp_path / 'dir'

@@ -52,9 +52,12 @@ class LoopResult:
 class Diverged:
     """A run stopped by a non-finite torque or state or the validity bound: when (sim time [s]) and why."""
     t: float
-    reason: str
     error: ValueError        # what simulate raises for it
     flown: LoopResult | None = None     # the run up to the last sample it completed
+
+    @property
+    def reason(self) -> str:
+        return str(self.error)
 
 
 # Every parameter the loop uses, read back from the objects it built (plant, law, generator); a parameter
@@ -188,7 +191,7 @@ class Batch:
             exc = NonFiniteError(torque_message(t_ns, float(stop[4]), float(stop[3])))
         else:
             exc = NonFiniteError(error_message(t_ns))
-        return Diverged(t_ns * 1e-9, str(exc), exc)
+        return Diverged(t_ns * 1e-9, exc)
 
 
 def record_bytes(values: dict) -> int:

@@ -53,7 +53,7 @@ def period(WT, VT, substeps, split, Mpp, L, c, tip, tip_bound, act_limit, X, que
     ua = actuate(u, act_limit)
     Q = queue.shape[0]
     in_force = queue[0] if Q else ua
-    second = (queue[1] if Q > 1 else ua) if Q else ua
+    second = queue[1] if Q > 1 else ua
     if split:
         status = advance(WT[1], VT[1], substeps[1], Mpp, L, c, X, in_force, w, buf, mid)
         if status == OK:
