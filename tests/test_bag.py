@@ -5,23 +5,29 @@ ros2msg schema text) and rosbags' AnyReader (rosbag2 reader, MCAP storage, which
 each type's RIHS01 hash against the embedded definitions). Crash cases run the writer in a
 child process (tests/bag_writer_child.py) and stop it with SIGKILL / SIGINT / SIGTERM.
 """
+import io
 import os
 import re
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import yaml
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import SeekingReader, make_reader
-from mcap.stream_reader import StreamReader
-from mcap.records import Message
+from mcap.records import Channel, Chunk, Message, MessageIndex
+from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 from mcap_ros2.decoder import DecoderFactory
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 from rclpy.serialization import serialize_message
 from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import Reader
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
@@ -472,7 +478,8 @@ def test_sigkill_leaves_bag_readable_to_last_chunk(tmp_path, options):
                 assert path == files[-1]  # only the last file ends inside a record
     assert streamed == len(got)
     # flexsat bag recover: every reader opens it, with every message up to the last chunk
-    assert recover(bag_dir) == [files[-1].name]
+    assert recover(bag_dir) == {files[-1].name: f'{files[-1].name}.unfinished',
+                                'metadata.yaml': 'metadata.yaml.unfinished'}
     with AnyReader([bag_dir]) as reader:
         assert [reader.deserialize(raw, c.msgtype).position[0] for c, _, raw in reader.messages()] == got
     with open(files[-1], 'rb') as f:
@@ -481,7 +488,7 @@ def test_sigkill_leaves_bag_readable_to_last_chunk(tmp_path, options):
                                                        range(len(files) - 1))
     status = yaml.safe_load(load_metadata(bag_dir)['custom_data'][BAG_RUN_STATUS])
     assert status['partial'] and 'recovered' in status['reasons'][-1]
-    assert bag_info(bag_dir).complete and positions(bag_dir) == got and recover(bag_dir) == []
+    assert bag_info(bag_dir).complete and positions(bag_dir) == got and recover(bag_dir) == {}
 
 
 @pytest.mark.parametrize('sig, options', [(signal.SIGINT, ()), (signal.SIGTERM, ()),
@@ -629,7 +636,7 @@ def refused_recover(capsys, bag_dir):
 
 @pytest.mark.parametrize('edit, message', [
     (lambda md: md + b'# caf\xe9\n', r'byte \d+ is not UTF-8'),
-    (lambda md: b'rosbag2_bagfile_information: [unclosed\n', r"not YAML \(expected ',' or ']'"),
+    (lambda md: b'rosbag2_bagfile_information: [unclosed\n', r"not YAML \((did not find )?expected ',' or ']'"),
     (lambda md: b'- rosbag2_bagfile_information\n- files\n', 'no rosbag2_bagfile_information mapping'),
     (lambda md: b'', 'no rosbag2_bagfile_information mapping'),
 ], ids=['not_utf8', 'not_yaml', 'yaml_list', 'empty'])
@@ -661,10 +668,149 @@ def test_recover_refuses_an_empty_or_missing_directory(tmp_path, capsys):
     assert not (tmp_path / 'nothing').exists()
 
 
+def test_recover_refuses_a_chunk_with_wrong_message_indexes(tmp_path, capsys):
+    """Only the last chunk's message indexes may be missing (the writer stopped before them)."""
+    bag_dir = tmp_path / 'bad'
+    write_sample(bag_dir, n=20, chunk_size=1500)
+    path = bag_dir / 'bad_0.mcap'
+    with open(path, 'rb') as f:
+        first = SeekingReader(f).get_summary().chunk_indexes[0]
+    data = bytearray(path.read_bytes()[:-200])
+    data[min(first.message_index_offsets.values()) + 15] ^= 1     # the first entry's log time
+    path.write_bytes(bytes(data))
+    assert refused_recover(capsys, bag_dir) == (f'flexsat bag recover: error: {path} is corrupt: the message '
+                                                f'indexes of the chunk at byte {first.chunk_start_offset} '
+                                                'do not match it\n')
+
+
 def test_recover_cli_finishes_an_unfinished_bag(tmp_path, capsys):
     bag_dir = unfinished_bag(tmp_path / 'cut')
     n = bag_info(bag_dir).message_count
+    before = {p.name: p.read_bytes() for p in bag_dir.iterdir()}
     assert cli.main(['bag', 'recover', str(bag_dir)]) == 0
     out, err = capsys.readouterr()
-    assert out == f'flexsat bag recover: {bag_dir}: finished cut_0.mcap; {n} messages\n' and err == ''
+    assert out == (f'flexsat bag recover: {bag_dir}: finished cut_0.mcap, the originals kept as '
+                   f'cut_0.mcap.unfinished, metadata.yaml.unfinished; {n} messages\n') and err == ''
+    assert {name: (bag_dir / f'{name}.unfinished').read_bytes() for name in before} == before
     assert bag_info(bag_dir).complete and load_metadata(bag_dir)['message_count'] == n
+    assert cli.main(['bag', 'recover', str(bag_dir)]) == 0
+    assert capsys.readouterr().out == f'flexsat bag recover: {bag_dir}: every file already finished; {n} messages\n'
+    assert sorted(p.name for p in bag_dir.iterdir()) == sorted([*before, *(f'{name}.unfinished' for name in before)])
+
+
+# ------------------------------------------------------------------------ flexsat bag recover at every cut
+
+def streamed(data):
+    """(topic, log time, bytes) of the messages the mcap stream reader reads before the cut."""
+    topics, out = {}, []
+    try:
+        for r in StreamReader(io.BytesIO(data)).records:
+            if isinstance(r, Channel):
+                topics[r.id] = r.topic
+            elif isinstance(r, Message):
+                out.append((topics[r.channel_id], r.log_time, bytes(r.data)))
+    except (McapError, struct.error):   # the record cut short (struct: the magic)
+        pass
+    return out
+
+
+def check_message_indexes(f, summary):
+    """Each chunk's message indexes follow it where its chunk index says, and point at each of its messages."""
+    for ci in summary.chunk_indexes:
+        f.seek(ci.chunk_start_offset + 9)
+        chunk = Chunk.read(ReadDataStream(f))
+        stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+        data = stream.read(size)
+        at_end = ci.chunk_start_offset + ci.chunk_length
+        pointed = set()
+        for cid, offset in sorted(ci.message_index_offsets.items(), key=lambda item: item[1]):
+            f.seek(offset)
+            opcode, length = struct.unpack('<BQ', f.read(9))
+            index = MessageIndex.read(ReadDataStream(io.BytesIO(f.read(length))))
+            assert (opcode, index.channel_id, offset) == (Opcode.MESSAGE_INDEX, cid, at_end)
+            at_end += 9 + length
+            for log_time, at in index.records:
+                opcode, n = struct.unpack_from('<BQ', data, at)
+                msg = Message.read(ReadDataStream(io.BytesIO(data[at + 9:at + 9 + n])), n)
+                assert (opcode, msg.channel_id, msg.log_time) == (Opcode.MESSAGE, cid, log_time)
+                pointed.add(at)
+        assert at_end == ci.chunk_start_offset + ci.chunk_length + ci.message_index_length
+        assert len(pointed) == sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+
+
+def recover_and_read(capsys, bag_dir):
+    """`flexsat bag recover BAG`: the count it prints, and what each indexed reader reads (all topics, and
+    topic by topic): {reader: [(topic, log time, bytes)] in log-time order}."""
+    assert cli.main(['bag', 'recover', str(bag_dir)]) == 0
+    count = int(re.fullmatch(r'flexsat bag recover: .*; (\d+) messages\n', capsys.readouterr().out).group(1))
+    md = load_metadata(bag_dir)   # what `ros2 bag info` shows
+    assert md['message_count'] == sum(t['message_count'] for t in md['topics_with_message_count']) == count
+    reads = {}
+    with Reader(bag_dir) as reader:
+        assert reader.message_count == sum(c.msgcount for c in reader.connections) == count
+        reads['rosbags'] = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+        reads['rosbags by topic'] = sorted(((c.topic, t, bytes(raw)) for conn in reader.connections
+                                            for c, t, raw in reader.messages(connections=[conn])), key=by_time)
+    with open(bag_dir / 'src_0.mcap', 'rb') as f:
+        reader = SeekingReader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == sum(summary.statistics.channel_message_counts.values()) == count
+        reads['mcap'] = [(c.topic, m.log_time, bytes(m.data)) for _, c, m in reader.iter_messages()]
+        reads['mcap by topic'] = sorted(((c.topic, m.log_time, bytes(m.data)) for topic in TOPICS
+                                         for _, c, m in reader.iter_messages(topics=[topic])), key=by_time)
+        check_message_indexes(f, summary)
+    return count, reads
+
+
+def by_time(message):
+    return message[1], message[0]
+
+
+def cut_points(data, summary):
+    """Cuts of a finished file in each region: the magic, the Header, every chunk's start and end ±1,
+    exactly at its end (before its message indexes) and inside them, DataEnd, the summary, the footer;
+    and a spread."""
+    footer_at = len(data) - 37
+    (summary_start,) = struct.unpack_from('<Q', data, footer_at + 9)
+    (header_length,) = struct.unpack_from('<Q', data, 9)
+    data_end = summary_start - 13
+    cuts = {0, 4, 8, 16, 17 + header_length, data_end - 1, data_end, data_end + 5, summary_start,
+            (summary_start + footer_at) // 2, footer_at - 1, footer_at + 20, len(data) - 1}
+    for ci in summary.chunk_indexes:
+        end = ci.chunk_start_offset + ci.chunk_length
+        cuts |= {ci.chunk_start_offset - 1, ci.chunk_start_offset + 1, end - 1, end, end + 1,
+                 end + ci.message_index_length // 2}
+    return sorted(cuts | set(range(0, len(data), len(data) // 5)))
+
+
+def test_recover_at_cuts_in_every_region(tmp_path, capsys):
+    """A finished bag cut anywhere, then recovered: what recover says, rosbags and the mcap indexed reader
+    (also topic by topic) read exactly the messages the cut left whole (those the mcap stream reader reads
+    before the cut: a prefix of the original's), every chunk fully indexed; the cut file and metadata.yaml
+    are kept as .unfinished. A file cut within its magic or Header becomes an MCAP with no messages."""
+    src = tmp_path / 'src'
+    write_sample(src, n=12, chunk_size=2000)
+    data = (src / 'src_0.mcap').read_bytes()
+    yaml_bytes = (src / 'metadata.yaml').read_bytes()
+    with open(src / 'src_0.mcap', 'rb') as f:
+        summary = SeekingReader(f).get_summary()
+    full = streamed(data)
+    assert len(full) == 12 * len(TOPICS) and len(summary.chunk_indexes) == 5
+    assert max(len(ci.message_index_offsets) for ci in summary.chunk_indexes) == len(TOPICS)
+    counts = {}
+    for cut in cut_points(data, summary):
+        bag_dir = tmp_path / str(cut)
+        bag_dir.mkdir()
+        (bag_dir / 'src_0.mcap').write_bytes(data[:cut])
+        (bag_dir / 'metadata.yaml').write_bytes(yaml_bytes)
+        whole = streamed(data[:cut])
+        assert whole == full[:len(whole)], cut
+        counts[cut], reads = recover_and_read(capsys, bag_dir)
+        assert counts[cut] == len(whole) and reads == dict.fromkeys(reads, sorted(whole, key=by_time)), cut
+        assert (bag_dir / 'src_0.mcap.unfinished').read_bytes() == data[:cut]
+        assert (bag_dir / 'metadata.yaml.unfinished').read_bytes() == yaml_bytes
+        shutil.rmtree(bag_dir)
+    for ci in summary.chunk_indexes:    # read once whole, with or without its message indexes
+        end = ci.chunk_start_offset + ci.chunk_length
+        assert counts[end - 1] < counts[end] == counts[end + 1] == counts[end + ci.message_index_length // 2]
+    assert counts[8] == counts[16] == 0 and counts[len(data) - 1] == len(full)

@@ -18,9 +18,10 @@ NAME = 'metadata.yaml'
 KEY = 'rosbag2_bagfile_information'
 
 
-# libyaml's emitter where PyYAML was built with it: the recorder rewrites metadata.yaml every flush, and the
-# pure-Python one took a sixth of its CPU in realtime runs.
+# libyaml's emitter and parser where PyYAML was built with it: the recorder rewrites metadata.yaml every
+# flush (the pure-Python emitter took a sixth of its CPU in realtime runs), and reading a bag parses it.
 _DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
+_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
 
 
 def dump(data) -> str:
@@ -30,7 +31,7 @@ def dump(data) -> str:
 def parse(text: str, where: str) -> dict:
     """The rosbag2_bagfile_information mapping of a metadata text; BagError if it is not one."""
     try:
-        doc = yaml.safe_load(text)
+        doc = yaml.load(text, Loader=_LOADER)
     except yaml.YAMLError as exc:
         raise BagError(f'{where} is not valid rosbag2 metadata: not YAML '
                        f'({" ".join(str(getattr(exc, "problem", exc)).split())})') from None
