@@ -5,8 +5,10 @@ from glob import glob
 from setuptools import find_packages, setup
 
 package_name = 'flexsat_ros'
-# The node list is stated once, in the interface module (plain Python, importable before install).
-NODES = runpy.run_path('flexsat_ros/interface.py')['NODES']
+# The node list and executable names are stated once, in the interface module (plain Python, importable
+# before install).
+interface = runpy.run_path('flexsat_ros/interface.py')
+NODES, EXECUTABLES = interface['NODES'], interface['EXECUTABLES']
 
 setup(
     name=package_name,
@@ -24,7 +26,8 @@ setup(
     extras_require={
         'plot': ['matplotlib'],
         'cluster': ['dask', 'distributed'],   # flexsat campaign run --scheduler
-        'test': ['pytest', 'pytest-timeout', 'pytest-xdist', 'matplotlib', 'rosbags', 'mcap-ros2-support', 'dask', 'distributed'],
+        'test': ['pytest', 'pytest-timeout', 'pytest-xdist', 'matplotlib', 'rosbags', 'mcap-ros2-support', 'dask',
+                 'distributed'],
     },
     zip_safe=True,
     maintainer='flexsat_ros developers',
@@ -34,7 +37,7 @@ setup(
     entry_points={
         'console_scripts': [
             'flexsat = flexsat_ros.tools.cli:main',
-            *(f'{name} = {module}:main' for name, module in NODES.items()),
+            *(f'{EXECUTABLES[name]} = {module}:main' for name, module in NODES.items()),
         ],
     },
 )

@@ -16,8 +16,9 @@ class Topic:
     content: str
 
 
-# Loop topics (reliable, volatile, KEEP_LAST LOOP_QOS_DEPTH: a reader preempted for a while, such as a
-# recorder on a loaded machine, is still sent what it missed; depth costs nothing per message).
+# Loop topics (reliable, volatile, publishers KEEP_LAST LOOP_QOS_DEPTH: a reader preempted for a while, such
+# as a recorder on a loaded machine, is still sent what it missed; depth costs nothing per message; the loop
+# nodes' readers KEEP_ALL, so what is lost is what a publisher dropped, reported and counted).
 MEASUREMENT = Topic('flexsat/measurement', 'sensor_msgs/msg/JointState',
                     'joint pitch: position psi [rad], velocity psi_dot [rad/s]; stamp t_k')
 REFERENCE = Topic('flexsat/reference', 'geometry_msgs/msg/Vector3Stamped',
@@ -57,7 +58,7 @@ ORBIT_FRAME = 'orbit'    # local vertical / local horizontal frame of the refere
 MEASUREMENT_JOINT = 'pitch'
 CONTROLLER_STATE_NAMES = ('e', 'ky_hat', 'U_hat_1', 'U_hat_2', 'U_hat_3', 'u', 'u_unlimited', 'saturated')
 
-# Nodes: name -> module (run with ``python -m``); also the executable name installed by setup.py.
+# Nodes: name -> module (run with ``python -m``).
 # The loop nodes declare their parameters from params.TABLE under the same name.
 LOOP_NODES = ('reference', 'controller', 'plant')
 NODES = {
@@ -68,6 +69,9 @@ NODES = {
     'replay': 'flexsat_ros.nodes.replay',
     'link': 'flexsat_ros.nodes.link',
 }
+#: node -> the executable setup.py installs (`ros2 run flexsat_ros <executable>`, a venv's bin/): the node's
+#: name, but no name of a standard command (a bare `link` would shadow coreutils' link(1) on PATH)
+EXECUTABLES = {**{name: name for name in NODES}, 'link': 'link_emulator'}
 
 # Bag metadata.yaml custom_data keys (string values).
 BAG_RUN_PARAMS = 'flexsat_ros/run_params'     # the run's resolved parameters, ROS params YAML

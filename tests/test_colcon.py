@@ -16,11 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from flexsat_ros.interface import LOOP_NODES, NODES
+from flexsat_ros.interface import EXECUTABLES, LOOP_NODES
 
 REPO = Path(__file__).resolve().parents[1]
 PKG = 'flexsat_ros'
-EXECUTABLES = (*NODES, 'flexsat')
 SOURCES = ('package.xml', 'setup.py', 'setup.cfg', 'pyproject.toml', 'resource', 'flexsat_ros', 'config',
            'launch')
 
@@ -96,7 +95,7 @@ def ros_run_resolve(package: str, executable: str, env: dict) -> Path:
 
 def test_colcon_install_layout(colcon_install):
     prefix = colcon_install
-    for exe in EXECUTABLES:
+    for exe in ('flexsat', *EXECUTABLES.values()):
         path = prefix / 'lib' / PKG / exe
         assert path.is_file(), f'missing executable {path}'
         assert os.access(path, os.X_OK), f'{path} is not executable'
@@ -169,20 +168,21 @@ def test_installed_nodes_fly_a_lockstep_run(colcon_install, procs, tmp_path):
 def test_installed_launch_file_names_installed_executables(colcon_install, tmp_path, monkeypatch):
     """Without the launch packages: the installed sil.launch.py loads, and every process it would
     start is an installed executable `ros2 run` finds (the recorder, then interface.LOOP_NODES)."""
-    monkeypatch.setattr(tempfile, 'tempdir', str(tmp_path))     # where plan() writes run files
+    monkeypatch.setattr(tempfile, 'tempdir', str(tmp_path))     # where plan() makes run directories
     share = colcon_install / 'share' / PKG
     plan = runpy.run_path(str(share / 'launch' / 'sil.launch.py'))['plan']
-    nodes = plan(str(share / 'config' / 'A1.yaml'), str(tmp_path / 'bag'))
+    _, nodes = plan(str(share / 'config' / 'A1.yaml'), str(tmp_path / 'bag'))
     assert list(nodes) == ['recorder', *LOOP_NODES]
     env = ros_run_env(colcon_install)
-    for executable in nodes:
-        ros_run_resolve(PKG, executable, env)
+    for node in nodes:
+        ros_run_resolve(PKG, EXECUTABLES[node], env)
 
 
 @pytest.mark.ros
 @pytest.mark.slow
 def test_launch_file_flies_a_recorded_run(colcon_install, procs, tmp_path):
-    """`ros2 launch flexsat_ros sil.launch.py` as LaunchService runs it: a lockstep run, recorded."""
+    """`ros2 launch flexsat_ros sil.launch.py` as LaunchService runs it: a lockstep run, recorded, exit 0,
+    its temporary run directory removed; a run the plant ends unhealthy exits 1."""
     try:   # (a bare `import launch` could find this repository's launch/ directory)
         importlib.import_module('launch_ros.actions')
     except ImportError as exc:
@@ -192,9 +192,8 @@ def test_launch_file_flies_a_recorded_run(colcon_install, procs, tmp_path):
     env['PYTHONPATH'] = ros_run_env(colcon_install)['PYTHONPATH']
     env['AMENT_PREFIX_PATH'] = os.pathsep.join(
         [str(colcon_install), *filter(None, os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep))])
-    params_file = tmp_path / 'short.yaml'
-    params_file.write_text('/**/plant:\n  ros__parameters:\n    duration: 1.0\n')
-    bag_dir = tmp_path / 'bag'
+    env['TMPDIR'] = str(tmp_path / 'tmp')      # where the launch makes its run directory
+    (tmp_path / 'tmp').mkdir()
     script = ('import sys\n'
               'from launch import LaunchDescription, LaunchService\n'
               'from launch.actions import IncludeLaunchDescription\n'
@@ -205,11 +204,23 @@ def test_launch_file_flies_a_recorded_run(colcon_install, procs, tmp_path):
               '        ("params_file", sys.argv[2]), ("bag", sys.argv[3]), ("clock_mode", "lockstep")])]))\n'
               'sys.exit(service.run())\n')
     launch_file = colcon_install / 'share' / PKG / 'launch' / 'sil.launch.py'
-    run = procs.start([sys.executable, '-c', script, str(launch_file), str(params_file), str(bag_dir)],
-                      name='launch', env=env, cwd=tmp_path)
+
+    def launch(name: str, plant_params: str):
+        params_file = tmp_path / f'{name}.yaml'
+        params_file.write_text(f'/**/plant:\n  ros__parameters:\n{plant_params}')
+        return procs.start([sys.executable, '-c', script, str(launch_file), str(params_file),
+                            str(tmp_path / name)], name=name, env=env, cwd=tmp_path)
+
+    run = launch('short', '    duration: 1.0\n')
     assert run.wait(timeout=120) == 0, run.output()
     assert 'run complete: cycles=100,' in run.output(), run.output()
+    assert not list((tmp_path / 'tmp').glob('flexsat_launch_*')), 'the run directory was left behind'
     from flexsat_ros.bag import run as bag_run
-    recorded, values = bag_run.load(str(bag_dir))
+    recorded, values = bag_run.load(str(tmp_path / 'short'))
     assert values['duration'] == 1.0 and values['clock_mode'] == 'lockstep'
     assert len(recorded.u) == 100
+    # the tip leaves a validity bound of 1e-9 Lb in the first samples: the plant ends the run, exit 1
+    run = launch('diverged', '    duration: 3.0\n    validity_tip_ratio: 1.0e-9\n')
+    assert run.wait(timeout=120) == 1, run.output()
+    assert 'plant exited with status 1: ' in run.output(), run.output()
+    assert not list((tmp_path / 'tmp').glob('flexsat_launch_*'))

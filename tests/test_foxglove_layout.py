@@ -1,5 +1,6 @@
 """config/foxglove_layout.json: a Foxglove layout whose every panel, topic and message path resolves
-in a bag recorded by `flexsat sil` (bags/sample_A1), decoded with mcap-ros2-support.
+in a bag recorded by `flexsat sil` (bags/sample_A1), decoded with mcap-ros2-support; and the layout
+README's sed command writes for a namespace (/sat1), whose topics are the same under the namespace.
 
 Message paths use the part of Foxglove's syntax the layout needs: ``/topic.field.field[index]``
 (negative indices count from the end). A JointState path ``.position[i]`` (or velocity, effort)
@@ -9,6 +10,8 @@ found at ``.name[i]`` in every message, so a label cannot drift from what it plo
 import json
 import math
 import re
+import shlex
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -17,6 +20,7 @@ from flexsat_ros import interface
 
 REPO = Path(__file__).resolve().parents[1]
 LAYOUT = REPO / 'config' / 'foxglove_layout.json'
+NAMESPACE = '/sat1'     # the namespace of README's example
 BAG = REPO / 'bags' / 'sample_A1'
 STEP = re.compile(r'\.([A-Za-z_]\w*)|\[(-?\d+)\]')
 JOINT_FIELDS = ('position', 'velocity', 'effort')
@@ -60,9 +64,35 @@ def mosaic_leaves(node) -> list[str]:
     return mosaic_leaves(node['first']) + mosaic_leaves(node['second'])
 
 
+def readme_namespace_command() -> list[str]:
+    """README's command writing the layout for NAMESPACE, as argv without its output redirection."""
+    lines = [ln.strip() for ln in (REPO / 'README.md').read_text(encoding='utf-8').splitlines()
+             if ln.strip().startswith('sed ') and 'foxglove_layout.json' in ln]
+    assert len(lines) == 1, f'expected one sed line for the layout in README.md, found {lines}'
+    argv = shlex.split(lines[0])
+    assert argv[-2] == '>' and NAMESPACE in argv[1], argv
+    return argv[:-2]
+
+
 @pytest.fixture(scope='module')
 def layout() -> dict:
     return json.loads(LAYOUT.read_text(encoding='utf-8'))
+
+
+@pytest.fixture(scope='module')
+def layouts(layout) -> dict[str, dict]:
+    """namespace -> layout: '/' as shipped, NAMESPACE as README's command writes it (run from the repo)."""
+    out = subprocess.run(readme_namespace_command(), cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return {'/': layout, NAMESPACE: json.loads(out.stdout)}
+
+
+def in_root(topic: str, ns: str) -> str:
+    """The bag topic of ``topic`` without the namespace ``ns`` (the sample bag's are in '/')."""
+    if ns == '/':
+        return topic
+    assert topic.startswith(ns + '/'), f'{topic} is not in {ns}'
+    return topic[len(ns):]
 
 
 @pytest.fixture(scope='module')
@@ -91,17 +121,29 @@ def test_layout_is_a_foxglove_layout(layout):
         assert entry['timestampMethod'] == 'headerStamp'   # sim time, the stamps the nodes set
 
 
-def test_layout_topics_are_the_interface_topics(layout):
+@pytest.mark.parametrize('ns', ['/', NAMESPACE])
+def test_layout_topics_are_the_interface_topics(layouts, ns):
     loop = {'/' + t.name.lstrip('/'): t for t in interface.LOOP_TOPICS}
-    for _, entry in panel_paths(layout):
+    for _, entry in panel_paths(layouts[ns]):
         topic, _ = parse_path(entry['value'])
-        assert topic in loop, f'{entry["value"]}: {topic} is not a loop topic of flexsat_ros.interface'
+        assert in_root(topic, ns) in loop, f'{entry["value"]}: {topic} is not a loop topic in {ns}'
 
 
-def test_every_path_resolves_to_a_finite_number_in_a_recorded_bag(layout, bag_messages):
-    for panel_id, entry in panel_paths(layout):
+def test_the_namespaced_layout_differs_only_in_its_topics(layouts):
+    root, spaced = layouts['/'], json.loads(json.dumps(layouts[NAMESPACE]))
+    for (_, ours), (_, theirs) in zip(panel_paths(root), panel_paths(spaced), strict=True):
+        assert theirs['value'] == NAMESPACE + ours['value']
+        theirs['value'] = ours['value']
+    assert spaced == root
+
+
+@pytest.mark.parametrize('ns', ['/', NAMESPACE])
+def test_every_path_resolves_to_a_finite_number_in_a_recorded_bag(layouts, bag_messages, ns):
+    """In the sample bag; a NAMESPACE path on the bag's topic without the namespace (a bag recorded in
+    NAMESPACE holds the same messages there)."""
+    for panel_id, entry in panel_paths(layouts[ns]):
         topic, steps = parse_path(entry['value'])
-        messages = bag_messages[topic]
+        messages = bag_messages[in_root(topic, ns)]
         assert messages, f'{panel_id}: {topic} has no message in {BAG}'
         for msg in messages:
             try:

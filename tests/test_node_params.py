@@ -24,7 +24,7 @@ from flexsat_ros.model.adaptive import AdaptiveLaw
 from flexsat_ros.model.reference import CommandGenerator
 from nominal import closed_form
 from flexsat_ros.tools.processes import ProcessSet, ros_env
-from rosclient import RosClient, node_args, topic, wait_node_ready, write_params
+from rosclient import RosClient, node_args, topic, wait_exit, wait_node_ready, write_params
 
 pytestmark = pytest.mark.ros
 
@@ -89,6 +89,10 @@ def test_list_describe_get_types(ros, nodes, node):
         assert p.range_text() in d.additional_constraints
         assert d.read_only is (not p.live), p.name
         assert d.type == types[p.name] == expected_type[p.kind], p.name
+        # the table's bounds (an open one as its end point), what `ros2 param describe` prints
+        floats = [(r.from_value, r.to_value, r.step) for r in d.floating_point_range]
+        assert floats == ([(p.low, p.high, 0.0)] if p.kind in ('float', 'float[3]') else []), p.name
+        assert bool(d.integer_range) is (p.kind == 'int'), p.name
         expected = 100 if p.name == 'min_subscribers' else A1[p.name]   # the fixture's override
         assert values[p.name] == expected, p.name
     if node == 'plant':
@@ -96,6 +100,7 @@ def test_list_describe_get_types(ros, nodes, node):
         assert d.read_only and 'read-only' in d.additional_constraints
         assert [(r.from_value, r.to_value) for r in d.integer_range] == [(1, 100)]
         assert described['torque_timeout'].read_only is False
+        assert [(r.from_value, r.to_value) for r in described['hub_inertia'].floating_point_range] == [(0.0, 1e9)]
 
 
 # --- setting -----------------------------------------------------------------------------------------
@@ -157,6 +162,9 @@ INVALID = [
     ('reference', 'target_pitch', NAN, 'not finite'),
     ('reference', 'omega_c', 0.0, 'out of range'),
     ('reference', 'zeta_c', -1.0, 'out of range'),
+    ('reference', 'target_pitch', 10.5, 'out of range'),      # outside the descriptor's range too
+    ('reference', 'target_pitch', 10.000001, 'out of range'),  # within rclpy's 1e-6 tolerance of its bound
+    ('controller', 'gamma', 1e13, 'out of range'),
 ]
 
 
@@ -170,8 +178,20 @@ def test_invalid_values_are_rejected_and_old_value_kept(ros, nodes, node, name, 
     assert why in result.reason, result.reason
     if why not in ('type', 'undeclared', 'read-only'):       # our table's check: names the parameter
         assert result.reason.startswith(f'{name}: ') and 'accepted: ' in result.reason, result.reason
+    if isinstance(value, float) and why in ('out of range', 'not finite'):    # its words, not rclpy's range's
+        assert result.reason == f'{name}: {value!r} is {why}; accepted: {params.BY_NAME[name].range_text()}'
     if known:
         assert ros.get(node, name) == old
+
+
+@pytest.mark.parametrize('node, assignment, reason', [
+    ('controller', 'gamma:=0.0', 'gamma: 0.0 is out of range; accepted: finite number in [1e-12, 1e+12]'),
+    ('plant', 'num_modes:=0', 'num_modes: 0 is out of range; accepted: integer in [1, 100]'),
+])
+def test_a_start_up_override_out_of_range_gets_the_tables_reason(procs, node, assignment, reason):
+    proc = procs.start_node(node, ['--ros-args', '-p', assignment])
+    assert wait_exit(proc, 60.0) == 2, proc.output()
+    assert reason in proc.output(), proc.output()
 
 
 def test_plant_live_parameters_and_reference_target(ros, nodes):

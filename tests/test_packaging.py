@@ -6,6 +6,7 @@ import importlib.metadata
 import importlib.util
 import os
 import runpy
+import shutil
 import site
 import subprocess
 import sys
@@ -20,7 +21,8 @@ from flexsat_ros.tools import sil
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH = REPO / 'launch' / 'sil.launch.py'
-CONSOLE_SCRIPTS = ('flexsat', *interface.NODES)
+CONSOLE_SCRIPTS = ('flexsat', *interface.EXECUTABLES.values())
+STANDARD_PATH = os.pathsep.join(('/usr/bin', '/bin'))   # where a system's own commands live
 
 
 def test_the_suites_own_editable_install_put_the_commands_in_bin():
@@ -58,8 +60,8 @@ def test_node_help_prints_usage_and_exits():
         assert proc.returncode == 0, f'{node} --help: {err}'
         assert out.startswith('usage:'), f'{node} --help printed {out[:200]!r}'
         assert 'error' not in err.lower() and '[INFO]' not in out + err, f'{node} started: {err}'
-        if node in interface.LOOP_NODES:
-            assert out.startswith(f'usage: {node} [-h] [--ros-args')
+        if node in params.RUN_NODES:       # the nodes whose usage is the table's
+            assert out.startswith(f'usage: {interface.EXECUTABLES[node]} [-h] [--ros-args')
             for p in params.TABLE:
                 if p.node == node:
                     assert f'  {p.name}  ' in out and p.range_text() in out, f'{node}: {p.name}'
@@ -91,26 +93,58 @@ def test_launch_file_declares_its_arguments_and_imports_launch_only_when_launche
     calls = [n for n in ast.walk(generate) if isinstance(n, ast.Call) and getattr(n.func, 'id', '') == 'Node']
     assert len(calls) == 1
     keywords = {k.arg: k.value for k in calls[0].keywords}
-    assert ast.unparse(keywords['package']) == 'PACKAGE' and ast.unparse(keywords['executable']) == 'executable'
+    assert ast.unparse(keywords['package']) == 'PACKAGE'
+    assert ast.unparse(keywords['executable']) == 'interface.EXECUTABLES[node]'
+    assert {('launch.event_handlers', 'OnShutdown'), ('launch.event_handlers', 'OnProcessExit')} <= inner
     module = launch_module()
     assert module['PACKAGE'] == 'flexsat_ros'
     assert set(module['ARGUMENTS']) == {'params_file', 'bag', 'clock_mode'}
 
 
 def test_launch_plan_is_the_sil_node_set(tmp_path, monkeypatch):
-    monkeypatch.setattr(tempfile, 'tempdir', str(tmp_path))     # where plan() writes run files
+    monkeypatch.setattr(tempfile, 'tempdir', str(tmp_path))     # where plan() makes run directories
     plan = launch_module()['plan']
     bag_dir = str(tmp_path / 'bag')
-    nodes = plan(str(REPO / 'config' / 'A2.yaml'), bag_dir, 'realtime')
+    run_dir, nodes = plan(str(REPO / 'config' / 'A2.yaml'), bag_dir, 'realtime')
     assert list(nodes) == ['recorder', *interface.LOOP_NODES]
     assert set(nodes) <= set(interface.NODES)
     run_file = nodes['plant'][nodes['plant'].index('--params-file') + 1]
+    assert Path(run_dir).parent == tmp_path and Path(run_dir).name.startswith('flexsat_launch_')
+    assert os.listdir(run_dir) == ['run_params.yaml'] and run_file == os.path.join(run_dir, 'run_params.yaml')
     assert nodes == sil.node_arguments(run_file, bag_dir=bag_dir, case='A2')
     values = params.resolve(run_file)
     assert values == params.resolve(str(REPO / 'config' / 'A2.yaml'), ['clock_mode:=realtime'])
-    assert params.resolve(plan(str(REPO / 'config' / 'A2.yaml'))['plant'][2])['clock_mode'] == 'lockstep'
+    assert params.resolve(plan(str(REPO / 'config' / 'A2.yaml'))[1]['plant'][2])['clock_mode'] == 'lockstep'
+    made = sorted(tmp_path.iterdir())
     with pytest.raises(params.ParameterError, match='clock_mode'):
         plan(str(REPO / 'config' / 'A1.yaml'), bag_dir, 'sometimes')
+    assert sorted(tmp_path.iterdir()) == made, 'a refused plan made a run directory'
+
+
+def test_launch_exit_status_follows_the_plant():
+    """The launch fails (exit 1) unless the plant exited 0 before the launch shut down."""
+    failure = launch_module()['plant_failure']
+    assert failure(0, shutting_down=False) is None
+    assert failure(1, shutting_down=False).startswith('plant exited with status 1: ')
+    assert failure(-9, shutting_down=True).startswith('plant exited with status -9: ')
+    assert 'before the plant finished' in failure(0, shutting_down=True)
+
+
+def declared_console_scripts(egg_base: Path) -> list[str]:
+    """The console scripts setup.py declares, as setuptools writes them (egg_info's entry_points.txt)."""
+    subprocess.run([sys.executable, 'setup.py', '-q', 'egg_info', '--egg-base', str(egg_base)], cwd=REPO,
+                   check=True, capture_output=True, timeout=120)
+    dist = importlib.metadata.Distribution.at(egg_base / 'flexsat_ros.egg-info')
+    return [ep.name for ep in dist.entry_points.select(group='console_scripts')]
+
+
+def test_no_console_script_shadows_a_system_command(tmp_path):
+    """A venv's bin/ comes first on PATH: no command the package installs may hide one of the system's."""
+    scripts = declared_console_scripts(tmp_path)
+    assert sorted(scripts) == sorted(CONSOLE_SCRIPTS)
+    assert shutil.which('ls', path=STANDARD_PATH), f'no ls on {STANDARD_PATH}: this check would find nothing'
+    shadowed = {name: path for name in scripts if (path := shutil.which(name, path=STANDARD_PATH))}
+    assert not shadowed, f'console scripts hiding system commands: {shadowed}'
 
 
 # import name -> (package.xml key, PyPI distribution) of every third-party module the package imports;

@@ -127,6 +127,21 @@ def test_range_texts():
     assert BY_NAME['Gamma'].range_text() == '3 numbers, each in [1e-12, 1e+12]'
 
 
+def test_descriptor_ranges_are_the_tables():
+    """What `ros2 param describe` shows: every bounded number's range, closed (an open end as its end point),
+    a missing bound as infinity; rclpy enforces it, so a value inside the table's range is inside it."""
+    from flexsat_ros.nodes.parameters import descriptor
+    for p in TABLE:
+        d = descriptor(p)
+        floats = [(r.from_value, r.to_value, r.step) for r in d.floating_point_range]
+        ints = [(r.from_value, r.to_value, r.step) for r in d.integer_range]
+        assert floats == ([(p.low, p.high, 0.0)] if p.kind in ('float', 'float[3]') else []), p.name
+        assert ints == ([(p.low, p.high, 1)] if p.kind == 'int' else []), p.name
+    unbounded = params.Param('x', 'plant', 'float', 1.0, '-', '-', 'x', low=0.0, low_open=True)
+    r, = descriptor(unbounded).floating_point_range
+    assert (r.from_value, r.to_value) == (0.0, math.inf) and unbounded.range_text() == 'finite number in (0, inf)'
+
+
 @pytest.mark.parametrize('name, value', [('gamma', 1e-320), ('omega_c', 1e308), ('torque_timeout', 1e-300),
                                          ('rate_hz', 1e-300), ('rate_hz', 9e-4),
                                          ('duration', 1e12), ('Gamma', [0.02, 1e-320, 0.04])])
