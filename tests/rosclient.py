@@ -326,6 +326,30 @@ def topic(name: str, ns: str | None = None) -> str:
     return f'{ns}/{name.lstrip("/")}' if ns else name
 
 
+# A process sending argv[1] JointStates to topic argv[2] as fast as it can, from a publisher that keeps one.
+FLOOD = '''
+import sys, time, rclpy
+from rclpy.duration import Duration
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from flexsat_ros.nodes.fastdds import use_fastdds_profile
+use_fastdds_profile(heartbeat_period=0.01)   # the final heartbeats tell the reader what is gone
+rclpy.init()
+node = rclpy.create_node('flood')
+pub = node.create_publisher(JointState, sys.argv[2],
+                            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+while pub.get_subscription_count() < 1:
+    time.sleep(0.01)
+msg = JointState(name=['a'] * 8, position=[0.1] * 8, velocity=[0.1] * 8, effort=[0.1] * 8)
+for i in range(int(sys.argv[1])):
+    msg.header.stamp.nanosec = i
+    pub.publish(msg)
+    if i == 0:   # a stream's leading gap reads as sent before we subscribed: sample 1 must arrive
+        pub.wait_for_all_acked(Duration(seconds=10))
+pub.wait_for_all_acked(Duration(seconds=10))
+'''
+
+
 class Loop:
     """Reference and controller processes (optionally in a namespace) and our inboxes on the loop topics."""
 

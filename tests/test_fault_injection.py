@@ -7,18 +7,26 @@ change it.
 import collections
 import signal
 import struct
+import sys
 
 import pytest
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
 
 from flexsat_ros import interface as m
 from flexsat_ros import params
 from flexsat_ros.model.config import period_ns
 from flexsat_ros.nodes import checks
+from flexsat_ros.nodes.qos import LATCHED_QOS
 from flexsat_ros.tools.hostile import EXTREME_PARAMETERS, Attacker, malformed
+from flexsat_ros.bag.run import load_run
+from flexsat_ros.model.loop import simulate
+from flexsat_ros.tools.report import from_loop, metrics
 from nominal import num_samples
-from recorded import LOOP, recorded  # noqa: F401  (fixture)
-from rosclient import (COLLECT_QOS, Loop, compare_with_simulate, node_status, ros, topic,  # noqa: F401
+from recorded import LOOP, recorded, write_run_params  # noqa: F401  (fixture)
+from tolerance import assert_close, metric_scale
+from rosclient import (COLLECT_QOS, FLOOD, Loop, compare_with_simulate, node_status, ros, topic,  # noqa: F401
                        wait_exit, write_params)
 
 pytestmark = pytest.mark.ros
@@ -77,9 +85,13 @@ def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
     ns = '/rogue'
     values = dict(A1, duration=1.0, torque_timeout=30.0)
     T = period_ns(values['rate_hz'])
+    bag = tmp_path / 'rogue'
+    rec = procs.start_node('recorder', ['--bag', str(bag), '--ros-args', '-r', f'__ns:={ns}', '-r', '/clock:=clock', '-p',
+                                        f'run_params_file:={write_run_params(tmp_path / "run.yaml", values)}'])
+    assert rec.wait_for_output('recording', 30), rec.output()
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
     rogue = Rogue(ros, ns, T, at={10, 40, 70})
-    run = loop.fly(values, exit_status=1)
+    run = loop.fly(values, 'plant', 'min_subscribers:=4', exit_status=1)   # the rogue's and the recorder's too
     dev = compare_with_simulate(run, values, label='under rogue messages', faults_ok=True, ours=rogue.sent)
     assert rogue.fired == {10, 40, 70}
     plant = run['status']
@@ -107,10 +119,80 @@ def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
                       and names_rogue_on(m.CLOCK, m.RUN)(st))
     assert plant['healthy'] is ctl['healthy'] is ref['healthy'] is False
     assert loop.controller.running and loop.reference.running
+    # The bag reads as the loop flew: what the nodes rejected set aside by reason, the rogue's well-formed
+    # torques (1e308) told from the plant's by the torque it applied, the verdict unhealthy.
+    procs.stop()
+    recorded = load_run(bag)
+    got, want = metrics(recorded.trajectory), metrics(from_loop(simulate(values)))
+    for key in ('max_abs_torque', 'max_abs_pitch_error', 'max_abs_tip_deflection', 'ky_hat_final'):
+        assert_close(got[key], want[key], ulps=16, scale=metric_scale(want, key), err_msg=key)
+    verdict = recorded.verdict()
+    aside = verdict['set_aside']
+    assert aside[topic(m.TORQUE.name, ns)] == {'nonfinite': 6, 'frame': 3}, aside
+    assert aside[topic(m.REFERENCE.name, ns)] == {'nonfinite': 6, 'frame': 3}, aside
+    assert aside[topic(m.MEASUREMENT.name, ns)] == {'joint': 9, 'shape': 9, 'nonfinite': 6}, aside
+    assert any(r.startswith(f'{topic(m.TORQUE.name, ns)}: 3 sample(s) with a second') for r in verdict['foreign'])
+    assert verdict['healthy'] is False
     print(f'\nrogue: controller rejected {sum(v for k, v in ctl.items() if k.startswith("fault."))}, '
           f'reference {sum(v for k, v in ref.items() if k.startswith("fault."))}; plant counted '
           f'{ {k: v for k, v in plant.items() if k.startswith("fault.")} }; max deviation {max(dev.values()):.1e}; '
           f'plant: {plant["reasons"]}')
+
+
+def test_a_clock_jump_and_a_forged_run_id_leave_the_run_as_it_was(procs, ros, tmp_path):
+    """From a second node, mid-run: one /clock tick 1 s ahead, then a run start with another id. The
+    reference names the jump when the plant's clock comes back and serves the samples from where it left
+    them; the forged id is ignored (flexsat/run has two publishers), the estimates are not reset. The run
+    ends on time equal to simulate(); the second publishers are named and the nodes unhealthy."""
+    ns = '/jump'
+    values = dict(A1, duration=1.0)
+    T = period_ns(values['rate_hz'])
+    loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
+    clock = ros.publisher(Clock, topic(m.CLOCK.name, ns))
+    done = set()
+
+    def on_meas(msg):
+        t = m.to_ns(msg.header.stamp)
+        if t == 30 * T and 'jump' not in done:
+            done.add('jump')
+            tick = Clock()
+            m.set_stamp(tick.clock, t + 1_000_000_000)
+            clock.publish(tick)
+        if t == 50 * T and 'run' not in done:
+            done.add('run')
+            ros.publisher(Header, topic(m.RUN.name, ns), LATCHED_QOS).publish(Header(frame_id='evil-run-id'))
+    ros.node.create_subscription(JointState, topic(m.MEASUREMENT.name, ns), on_meas, COLLECT_QOS)
+    run = loop.fly(values)
+    assert done == {'jump', 'run'}
+    dev = compare_with_simulate(run, values, label='after a clock jump and a forged run id', faults_ok=True)
+    assert run['status']['timeouts'] == 0
+
+    def named(st, *topics):
+        return all(f'{topic(t.name, ns)} has publishers of 2 nodes: ' in st.get('reasons', '') for t in topics)
+    ref = node_status(ros, loop.diag, 'reference', ns,
+                      until=lambda st: st.get('fault.clock_jump', 0) >= 1 and st.get('fault.run_foreign', 0) >= 1
+                      and named(st, m.CLOCK, m.RUN))
+    ctl = node_status(ros, loop.diag, 'controller', ns,
+                      until=lambda st: st.get('fault.run_foreign', 0) >= 1 and named(st, m.RUN))
+    assert ref['fault.clock_jump'] == 1 and 'fault.stale' not in ref, ref
+    assert ref['run_id'] == ctl['run_id'] == run['status']['run_id'] and ctl['runs'] == ref['runs'] == 1, (ref, ctl)
+    assert ros.node.get_fully_qualified_name() in ref['reasons'] and ref['healthy'] is ctl['healthy'] is False
+    print(f'\nclock jump, forged run id: reference {ref["reasons"]}; max deviation {max(dev.values()):.1e}')
+
+
+def test_a_flood_is_counted_to_the_last_message(procs, ros, tmp_path):
+    """10,000 measurements from a publisher that keeps one: the controller rejects what it took (no
+    pitch joint) and counts what the flood's own queue dropped before it took it (message_lost): the two
+    add up to what was sent."""
+    ns, sent = '/flood', 10_000
+    loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', A1), ns)
+    flood = procs.start([sys.executable, '-c', FLOOD, str(sent), topic(m.MEASUREMENT.name, ns)], name='flood')
+    assert flood.wait(60) == 0, flood.output()
+    ctl = node_status(ros, loop.diag, 'controller', ns,
+                      until=lambda st: st.get('fault.joint', 0) + st.get('fault.lost', 0) >= sent)
+    assert ctl['fault.joint'] + ctl.get('fault.lost', 0) == sent, ctl
+    assert loop.controller.running
+    print(f'\nflood of {sent}: controller rejected {ctl["fault.joint"]}, lost {ctl.get("fault.lost", 0)}')
 
 
 def test_extreme_parameters_are_rejected_live(procs, ros, tmp_path):

@@ -249,27 +249,6 @@ def test_sigkill_keeps_everything_flushed(procs, tmp_path):
     assert bag_run.load_run(run.bag).verdict()['partial']
 
 
-FLOOD = '''
-import sys, time, rclpy
-from rclpy.duration import Duration
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import JointState
-from flexsat_ros.nodes.fastdds import use_fastdds_profile
-use_fastdds_profile(heartbeat_period=0.01)   # the final heartbeats tell the reader what is gone
-rclpy.init()
-node = rclpy.create_node('flood')
-pub = node.create_publisher(JointState, '/flexsat/truth',
-                            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
-while pub.get_subscription_count() < 1:
-    time.sleep(0.01)
-msg = JointState(name=['a'] * 8, position=[0.1] * 8, velocity=[0.1] * 8, effort=[0.1] * 8)
-for i in range(int(sys.argv[1])):
-    msg.header.stamp.nanosec = i
-    pub.publish(msg)
-    if i == 0:   # a stream's leading gap reads as sent before we subscribed: sample 1 must arrive
-        pub.wait_for_all_acked(Duration(seconds=10))
-pub.wait_for_all_acked(Duration(seconds=10))
-'''
 
 
 def test_lost_messages_are_reported(procs, tmp_path):
@@ -280,7 +259,7 @@ def test_lost_messages_are_reported(procs, tmp_path):
     bag = tmp_path / 'flood'
     rec = procs.start_node('recorder', ['--bag', str(bag), '--topics', '/flexsat/truth'])
     assert rec.wait_for_output('recording', 30)
-    pub = procs.start([sys.executable, '-c', FLOOD, str(sent)], name='flood')
+    pub = procs.start([sys.executable, '-c', FLOOD, str(sent), '/flexsat/truth'], name='flood')
     assert pub.wait(60) == 0, pub.output()
     rec.stop()
     kept = bag_info(bag).topics['/flexsat/truth'].message_count

@@ -7,6 +7,12 @@ counts and its verdict, and /diagnostics the plant's final status. Repeated samp
 resending an unanswered sample, the controller answering a repeat) are counted once, by stamp: the first
 one recorded. A bag cut short (recorder killed) gives the samples it holds, and says it is partial.
 
+What the loop used, not whatever was recorded: a message the nodes' boundary checks (nodes/checks.py)
+reject is set aside, counted by topic and reason, as the node receiving it did. The run's own node
+publishes one message per stamp (its repeats byte for byte), so a second, different well-formed message
+for a stamp is foreign loop traffic: counted, and the verdict is unhealthy. Where the plant's own record
+tells which one it took (truth: the pitch it measured, the torque it applied), that one is used.
+
     run = load_run('bags/A1_...')     # trajectory, values, case, info, verdict()
 """
 from __future__ import annotations
@@ -20,11 +26,13 @@ import yaml
 
 from .. import interface as m
 from .. import params
+from ..nodes import checks
 from ..trajectory import Trajectory, deflection_at_Lb
 from .errors import BagError
 from .read import BagInfo, BagReader
 
 EVENTS = {'diagnostics': m.DIAGNOSTICS, 'run': m.RUN, 'parameter_events': m.PARAMETER_EVENTS}
+CHECKS = {'measurement': checks.measurement, 'reference': checks.reference, 'torque': checks.torque}
 
 
 class RunDataError(BagError):
@@ -81,6 +89,8 @@ class Streams:
     info: BagInfo
     topics: dict[str, str]                      # role -> bag topic
     custom: dict[str, str]
+    set_aside: dict[str, dict[str, int]] = field(default_factory=dict)   # bag topic -> {reason: messages}
+    conflicts: dict[str, int] = field(default_factory=dict)   # bag topic -> stamps with a second message
 
 
 def read_streams(bag_dir, roles=tuple(m.ROLES), events=tuple(EVENTS)) -> Streams:
@@ -98,6 +108,9 @@ def read_streams(bag_dir, roles=tuple(m.ROLES), events=tuple(EVENTS)) -> Streams
         samples: dict[str, dict[int, Any]] = {r: {} for r in roles if r in names}
         published: dict[str, dict[int, int]] = {r: {} for r in samples}
         got_events: dict[str, list] = {e: [] for e in events}
+        set_aside: dict[str, dict[str, int]] = {}
+        others: dict[str, dict[int, list]] = {r: {} for r in samples}   # different messages per stamp
+        first_data: dict[str, dict[int, bytes]] = {r: {} for r in samples}
         for msg in reader.messages(list(by_topic)):
             role = by_topic[msg.topic]
             try:
@@ -108,11 +121,39 @@ def read_streams(bag_dir, roles=tuple(m.ROLES), events=tuple(EVENTS)) -> Streams
             if role in got_events:
                 got_events[role].append((decoded, msg.publish_time_ns))
                 continue
+            if role in CHECKS:
+                try:
+                    CHECKS[role](decoded)
+                except checks.Invalid as exc:
+                    reasons = set_aside.setdefault(msg.topic, {})
+                    reasons[exc.reason] = reasons.get(exc.reason, 0) + 1
+                    continue
             stamp = m.to_ns(decoded.clock if role == 'clock' else decoded.header.stamp)
             if stamp not in samples[role]:
                 samples[role][stamp] = decoded
                 published[role][stamp] = msg.publish_time_ns
-    return Streams(samples, published, got_events, info, names, custom)
+                first_data[role][stamp] = bytes(msg.data)
+            elif bytes(msg.data) != first_data[role][stamp]:
+                others[role].setdefault(stamp, []).append(decoded)
+    _take_the_plants(samples, others)
+    conflicts = {names[r]: len(o) for r, o in others.items() if o}
+    return Streams(samples, published, got_events, info, names, custom, set_aside, conflicts)
+
+
+def _take_the_plants(samples: dict, others: dict) -> None:
+    """At a stamp with two different messages, the measurement and torque the plant's truth records."""
+    truth = samples.get('truth', {})
+    own = {'measurement': lambda msg, x: checks.measurement(msg)[1:] == (x.position[0], x.velocity[0]),
+           'torque': lambda msg, x: checks.torque(msg)[1] == x.effort[0]}
+    for role, is_own in own.items():
+        for stamp, candidates in others.get(role, {}).items():
+            x = truth.get(stamp)
+            if x is None or not x.effort or not x.velocity:
+                continue
+            for msg in [samples[role][stamp], *candidates]:
+                if is_own(msg, x):
+                    samples[role][stamp] = msg
+                    break
 
 
 @dataclass
@@ -221,8 +262,9 @@ def verdict(s: Streams, *, last_s: float, values: dict, run_params_found: bool) 
     partial: a file unfinished, the recorder's own verdict partial, no final plant status saying done,
     or the recording ends (last sample at ``last_s``) before the run's duration. complete: not partial
     and no topic lost a message; 'unknown' when the bag has no loss counts (another recorder's, e.g.
-    `ros2 bag record`). healthy, a fact of the run rather than of the recording: not partial and no loop
-    node's last status unhealthy (level ERROR). ``reasons`` says why not, one line each.
+    `ros2 bag record`). healthy, a fact of the run rather than of the recording: not partial, no loop
+    node's last status unhealthy (level ERROR) and no foreign loop traffic in the bag. ``reasons`` says
+    why not, one line each, and what was set aside.
     """
     reasons: list[str] = []
     partial = False
@@ -260,5 +302,12 @@ def verdict(s: Streams, *, last_s: float, values: dict, run_params_found: bool) 
         if st is not None and (st.get('healthy') is False or st.get('level', 0) >= 2):
             unhealthy.append(f'{node}: {st.get("reasons") or st.get("message")}')
     reasons += unhealthy
-    return {'complete': complete, 'healthy': not partial and not unhealthy,
-            'partial': partial, 'reasons': reasons, 'loss': loss, 'plant_status': plant}
+    for topic, why in sorted(s.set_aside.items()):
+        counts = ', '.join(f'{r} {n}' for r, n in sorted(why.items()))
+        reasons.append(f'{topic}: {sum(why.values())} message(s) the nodes reject set aside ({counts})')
+    foreign = [f'{topic}: {n} sample(s) with a second, different message (foreign loop traffic)'
+               for topic, n in sorted(s.conflicts.items())]
+    reasons += foreign
+    return {'complete': complete, 'healthy': not partial and not unhealthy and not foreign,
+            'partial': partial, 'reasons': reasons, 'loss': loss, 'plant_status': plant,
+            'set_aside': s.set_aside, 'foreign': foreign}

@@ -50,6 +50,11 @@ class CommandGenerator:
         self._A1 = generator_matrix(zeta_c, omega_c)
         self._cache.clear()
 
+    def restart(self, t_ns: int, v) -> None:
+        """Continue from the state v at t_ns (a value ``update`` returned), with the current shape."""
+        self.t_ns = t_ns
+        self.v = np.array(v, dtype=float)
+
     def set_target(self, target: float) -> None:
         self.v = np.array([target, self.v[1], self.v[2]])
 

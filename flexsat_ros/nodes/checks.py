@@ -6,6 +6,7 @@ what was wrong. Pure functions over message objects: a malformed message never r
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 from .. import interface as m
 
@@ -69,12 +70,15 @@ def run_start(msg) -> str:
 
 
 class RunFollower:
-    """Which run a node is in, from the latched run start (flexsat/run) the plant publishes."""
+    """Which run a node is in, from the latched run start (flexsat/run) the plant publishes. A message
+    does not say who sent it (ros2/rclpy#1465), so a run start is taken only while the run topic has one
+    publisher, the plant's: ``publishers()`` is the subscription's matched publisher count."""
 
-    def __init__(self, faults):
+    def __init__(self, faults, publishers: Callable[[], int]):
         self.run_id = ''
         self.runs = 0
         self._faults = faults
+        self._publishers = publishers
 
     def take(self, msg) -> str | None:
         """'first' for the first run heard (the node's fresh state is that run's), 'new' for a later one
@@ -85,6 +89,10 @@ class RunFollower:
             self._faults.report(exc.reason, f'run start rejected: {exc}')
             return None
         if run_id == self.run_id:
+            return None
+        if (n := self._publishers()) > 1:
+            self._faults.report('run_foreign', f'run start {run_id!r} ignored: {m.RUN.name} has {n} publishers, '
+                                               'a run id counts only from the plant\'s')
             return None
         self.runs += 1
         first, self.run_id = not self.run_id, run_id

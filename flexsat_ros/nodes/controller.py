@@ -29,7 +29,7 @@ from . import checks, parameters
 from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, summary
 from .faults import Faults
 from .peers import PeerWatch
-from .qos import LATCHED_QOS, LOOP_QOS
+from .qos import LATCHED_QOS, LOOP_QOS, LOOP_READER_QOS
 from .spin import run_node
 
 REFERENCE_BUFFER = 16   # reference samples kept for pairing
@@ -46,12 +46,13 @@ class ControllerNode(Node):
         self.pub_torque = self.create_publisher(WrenchStamped, m.TORQUE.name, LOOP_QOS)
         self.pub_state = self.create_publisher(JointState, m.CONTROLLER_STATE.name, LOOP_QOS)
         self.status_pub = StatusPublisher(self, m.status_name('controller', self.get_namespace()))
-        self.peers = PeerWatch(self, then=self.publish_status)
-        self.create_subscription(JointState, m.MEASUREMENT.name, self._on_measurement, LOOP_QOS,
+        self.faults = Faults(self.get_logger())
+        self.peers = PeerWatch(self, self.faults, then=self.publish_status)
+        self.create_subscription(JointState, m.MEASUREMENT.name, self._on_measurement, LOOP_READER_QOS,
                                  event_callbacks=self.peers.callbacks(m.MEASUREMENT.name))
-        self.create_subscription(Vector3Stamped, m.REFERENCE.name, self._on_reference, LOOP_QOS,
+        self.create_subscription(Vector3Stamped, m.REFERENCE.name, self._on_reference, LOOP_READER_QOS,
                                  event_callbacks=self.peers.callbacks(m.REFERENCE.name))
-        self.create_subscription(Header, m.RUN.name, self._on_run, LATCHED_QOS,
+        run_sub = self.create_subscription(Header, m.RUN.name, self._on_run, LATCHED_QOS,
                                  event_callbacks=self.peers.callbacks(m.RUN.name))
         self.create_service(Trigger, '~/reset_estimates', self._on_reset)
         self.create_timer(STATUS_PERIOD, self.publish_status, clock=WALL_CLOCK)
@@ -64,8 +65,7 @@ class ControllerNode(Node):
         self._last_t = None           # stamp of the last answered sample
         self._t_now = 0
         self.counts = dict(samples=0, repeats=0, superseded=0, saturated=0)
-        self.faults = Faults(self.get_logger())
-        self.run = checks.RunFollower(self.faults)
+        self.run = checks.RunFollower(self.faults, run_sub.get_publisher_count)
         self.errors: list[str] = []        # reasons this run's control is not to be trusted
         self.get_logger().info(f'adaptive law ready: ky_hat(0) = {self.law.ky_hat:g}, '
                                f'lam = {self.law.gains.lam:g}, gamma = {self.law.gains.gamma:g}')

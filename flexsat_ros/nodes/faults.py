@@ -10,8 +10,8 @@ class Faults:
         self.counts: dict[str, int] = {}
         self._bursts: dict[str, int] = {}
 
-    def report(self, reason: str, text: str) -> None:
-        self.counts[reason] = self.counts.get(reason, 0) + 1
+    def report(self, reason: str, text: str, n: int = 1) -> None:
+        self.counts[reason] = self.counts.get(reason, 0) + n
         n = self._bursts.get(reason, 0) + 1
         self._bursts[reason] = n
         if n == 1:

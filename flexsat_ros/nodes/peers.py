@@ -6,6 +6,10 @@ are looked up by node name. A run's loop topic has one publishing node (a restar
 publishers of a second node -- a replayed bag, another bench on the domain, a rogue -- are named in a
 reason that makes the run unhealthy. Node names the graph has not learnt yet are looked up again at the
 next check (``check``, on the node's status timer), and at the end (``check(final=True)``).
+
+The same subscriptions count what never reached the node: a loop reader keeps every sample until taken
+(qos.LOOP_READER_QOS), so a message is lost only when its publisher's queue dropped it first (a flood
+faster than the node takes it), and the middleware reports that as message_lost: counted as fault 'lost'.
 """
 from __future__ import annotations
 
@@ -18,20 +22,33 @@ UNKNOWN = '_NODE_NAME_UNKNOWN_'
 
 class PeerWatch:
     """``callbacks(topic)`` for each watched subscription. A topic whose publishers are of more than one
-    node adds a reason to ``reasons`` (logged as an error), then ``then()`` is called."""
+    node adds a reason to ``reasons`` (logged as an error), then ``then()`` is called; messages lost are
+    counted in ``faults`` (nodes.faults.Faults)."""
 
-    def __init__(self, node, then: Callable[[], None] = lambda: None):
+    def __init__(self, node, faults, then: Callable[[], None] = lambda: None):
         self._node = node
+        self._faults = faults
         self._then = then
         self.reasons: list[str] = []
         self._matched: dict[str, tuple[int, int]] = {}  # topic -> (publishers ever matched, matched now)
         self._named: dict[str, dict[tuple, str]] = {}   # topic -> {publisher gid: its node}
         self._pending: set[str] = set()                 # topics whose publishers are not all named
         self._reported: set[str] = set()
+        self._lost: dict[str, int] = {}                 # topic -> messages lost so far
 
     def callbacks(self, topic: str) -> SubscriptionEventCallbacks:
         name = self._node.resolve_topic_name(topic)
-        return SubscriptionEventCallbacks(matched=lambda info: self._on_matched(name, info))
+        return SubscriptionEventCallbacks(matched=lambda info: self._on_matched(name, info),
+                                          message_lost=lambda info: self._on_lost(name, info))
+
+    def _on_lost(self, topic: str, info) -> None:
+        # From the total, as for matched: an event taken twice reads a change of 0.
+        n = info.total_count - self._lost.get(topic, 0)
+        if n <= 0:
+            return
+        self._lost[topic] = info.total_count
+        self._faults.report('lost', f'{topic}: {n} message(s) dropped by their publisher before this node '
+                                    'took them (queue overflow)', n)
 
     def _on_matched(self, topic: str, info) -> None:
         # From the counts, not the *_change fields: an event taken twice reads a change of 0.

@@ -51,7 +51,7 @@ from . import checks, parameters
 from .diagnostics import STATUS_PERIOD, WALL_CLOCK, StatusPublisher, level_of, summary
 from .faults import Faults
 from .peers import PeerWatch
-from .qos import LATCHED_QOS, LOOP_QOS
+from .qos import LATCHED_QOS, LOOP_QOS, LOOP_READER_QOS
 from .realtime import DeadlineWatch, Latency, Ticker, apply_options, calibrate, gc_collections
 from .spin import run_node
 
@@ -81,9 +81,10 @@ class PlantNode(Node):
         self.pub_clock = self.create_publisher(Clock, m.CLOCK.name, LOOP_QOS)
         self.pub_run = self.create_publisher(Header, m.RUN.name, LATCHED_QOS)
         self.status_pub = StatusPublisher(self, m.status_name('plant', self.get_namespace()))
-        self.peers = PeerWatch(self, then=lambda: self.errors.extend(
+        self.faults = Faults(self.get_logger())
+        self.peers = PeerWatch(self, self.faults, then=lambda: self.errors.extend(
             r for r in self.peers.reasons if r not in self.errors))
-        self.create_subscription(WrenchStamped, m.TORQUE.name, self._on_torque, LOOP_QOS,
+        self.create_subscription(WrenchStamped, m.TORQUE.name, self._on_torque, LOOP_READER_QOS,
                                  event_callbacks=self.peers.callbacks(m.TORQUE.name))
         self.create_service(Trigger, '~/start', self._on_start)
 
@@ -92,7 +93,6 @@ class PlantNode(Node):
         self._clock_msg = Clock()
         self.counts = dict(cycles=0, timeouts=0, resends=0, clamped=0, missed_deadlines=0,
                            published_measurement=0, published_truth=0, published_clock=0)
-        self.faults = Faults(self.get_logger())
         self.errors: list[str] = []        # reasons the run is not to be trusted
         self.run_id = ''
         self.u_applied = 0.0

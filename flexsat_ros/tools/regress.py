@@ -117,7 +117,7 @@ class RegressResult:
 
 
 def _load_inputs(bag_dir: str):
-    s = bag_run.read_streams(bag_dir, ('measurement', 'reference', 'torque'))
+    s = bag_run.read_streams(bag_dir, ('measurement', 'reference', 'torque', 'truth'))
     for role in ('measurement', 'reference', 'torque'):
         if role not in s.topics:
             raise bag_run.RunDataError(f'{bag_dir}: no {m.ROLES[role].name} topic in the bag '
