@@ -102,12 +102,13 @@ def processes_naming(text: str) -> list[int]:
 def fly_sil(bag: Path) -> RunRecord:
     """`flexsat sil` of A1 for SUITE_DURATION, recorded to ``bag``."""
     began = time.time_ns()
+    logs = bag.with_name(f'{bag.name}_logs')
     run = subprocess.run([*CLI, 'sil', '--params-file', A1, '-p', f'duration:={SUITE_DURATION}', '--bag',
-                          str(bag), '--json'], cwd=REPO, capture_output=True, text=True, timeout=180,
-                         stdin=subprocess.DEVNULL)
+                          str(bag), '--logs', str(logs), '--json'], cwd=REPO, capture_output=True, text=True,
+                         timeout=180, stdin=subprocess.DEVNULL)
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(run.stdout.strip().splitlines()[-1])
-    logs = Path(result['logs'])
+    assert result['logs'] == str(logs), result
     record = RunRecord(bag=bag, run_params=logs / 'run_params.yaml',
                        values=params.resolve(A1, [f'duration:={SUITE_DURATION}']),
                        status=recorded_plant_status(bag, (logs / 'plant.log').read_text()),

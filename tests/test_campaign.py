@@ -5,8 +5,10 @@ mid-campaign, and the SIL sample through the node processes."""
 import json
 import math
 import os
+import shutil
 import signal
 import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -202,6 +204,30 @@ def test_sil_sample_flies_the_worst_run_through_the_nodes(flown, capsys):
         assert r['reproduced'] and r['samples_missing_in_bag'] in (0, 1), r
         assert (Path(r['bag']) / 'metadata.yaml').exists()
     assert s['sil']['all_reproduced']
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_sil_flight_that_cannot_fly_is_one_line(flown, tmp_path):
+    """`--sil K` and `rerun --bag`, their node processes unable to start (an RMW implementation that is not
+    installed: each node exits at once): one line naming the flight, exit status 3, the node logs kept."""
+    spec, out, _ = flown
+    copy = tmp_path / 'dir'
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns('sil'))      # no SIL bag of an earlier test
+    tmp = tmp_path / 'tmp'
+    tmp.mkdir()
+    # TMPDIR: where the kept logs go (the domain leases there are its own: no node reaches DDS)
+    env = dict(os.environ, RMW_IMPLEMENTATION='rmw_not_installed_cpp', TMPDIR=str(tmp))
+    for args, bag in ((['run', spec, '--out', copy, '--sil', '1', '--no-figures'], None),
+                      (['rerun', copy, 0, '--bag', tmp_path / 'bag'], tmp_path / 'bag')):
+        run = subprocess.run([sys.executable, '-m', 'flexsat_ros.tools.cli', 'campaign', *map(str, args), '--json'],
+                             cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+        [line] = run.stderr.strip().splitlines()
+        assert run.returncode == 3 and line.startswith('flexsat campaign: error: SIL flight to '), run.stderr
+        assert str(bag or copy / 'sil' / 'run-') in line and 'recorder did not start' in line
+        assert 'rmw_not_installed_cpp' in line and 'Traceback' not in line
+        logs = Path(line.rsplit('; node logs in ', 1)[1])
+        assert logs.parent == tmp and (logs / 'recorder.log').exists()
 
 
 def worker_pids(pid: int) -> list[int]:

@@ -6,6 +6,7 @@ trajectory, a row beyond the run count, a misnamed copy, truncated or rewritten 
 flexsat's); each refusal is one stderr line naming the file, exit status 2, every file of DIR untouched."""
 import json
 import shutil
+import signal
 import time
 import zipfile
 from pathlib import Path
@@ -16,7 +17,8 @@ import yaml
 
 from flexsat_ros.tools.campaign import command, silsample, store
 from flexsat_ros.tools.campaign import spec as specmod
-from test_campaign import campaign, same_rows, spec_doc, write_spec
+from flexsat_ros.tools.processes import ProcessSet
+from test_campaign import campaign, finished_rows, run_cli, same_rows, spec_doc, write_spec
 
 # Six runs of one second; run 5 alone draws a validity bound of 0.03 m, which its tip passes in the run.
 CHANGES = {'runs': 6, 'seed': 5,
@@ -171,6 +173,35 @@ def test_own_derived_files_are_made_again_an_orphan_trajectory_is_flown_again(fl
     rc, text, _ = campaign('run', spec, '--out', again, '--json', '--no-figures', '--workers', '1', capsys=capsys)
     assert rc == 0 and json.loads(text)['runs_flown_now'] == 1       # the tables rewritten: flexsat's own
     assert same_rows(store.read_table(str(again / 'runs.parquet')), rows)
+
+
+def test_a_directory_in_use_is_refused_at_once_untouched(tmp_path, capsys):
+    """While one `campaign run` flies into DIR (held with SIGSTOP once it has written a row), a second run,
+    a report and a rerun of DIR are refused at once with one line naming it, exit 2, DIR as it was; the
+    first then finishes the campaign."""
+    spec = write_spec(tmp_path / 'spec.yaml', runs=100)
+    out = tmp_path / 'dir'
+    args = ['run', spec, '--out', out, '--batch', 1, '--workers', 1, '--json', '--no-figures']
+    with ProcessSet(log_dir=tmp_path / 'logs') as procs:
+        first = run_cli(args, procs, 'first')
+        t0 = time.monotonic()
+        while not ((out / 'rows').is_dir() and finished_rows(out)):
+            assert first.running and time.monotonic() - t0 < 120, first.output()
+            time.sleep(0.01)
+        first.send_signal(signal.SIGSTOP)       # its group: the command and its worker
+        try:
+            assert first.running and finished_rows(out) < 100
+            before = files(out)
+            for second in (args, ['report', out], ['rerun', out, 0]):
+                rc, _, err = campaign(*second, capsys=capsys)
+                assert rc == 2 and err == (f'flexsat campaign: error: {out} is in use by another flexsat campaign '
+                                           'command (it holds .lock); nothing overwritten: run this one once that has '
+                                           'ended\n'), (second, err)
+            assert files(out) == before
+        finally:
+            first.send_signal(signal.SIGCONT)
+        assert first.wait(120) == 0, first.output()
+    assert json.loads(first.output().strip().splitlines()[-1])['runs_flown_now'] == 100
 
 
 BASE = spec_doc()['base']

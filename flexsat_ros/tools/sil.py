@@ -6,6 +6,10 @@ subscribed, then reference, controller and plant; show progress (sim time, real-
 plant's /diagnostics; when the plant has flown ``duration`` stop the others (the recorder last, so it
 finalizes the bag), then print the same summary as `flexsat sim`, computed from the bag.
 Ctrl-C, a node dying, or any error stops every process; the bag stays readable.
+
+Exit status of `flexsat sil`: 0 a healthy run recorded whole; 1 the run flew but is unhealthy or the recorder
+lost messages (reasons on stderr, the summary and its JSON still printed); 2 bad input, before anything
+starts; 3 the run could not be flown (a node did not start or died, namespaces refused); 130 interrupted.
 """
 from __future__ import annotations
 
@@ -13,6 +17,7 @@ import contextlib
 import datetime
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -29,10 +34,54 @@ RECORDER_READY = 'recording'
 RUN_KEYS = ('cycles', 'real_time_factor', 'wall_time', 'timeouts', 'resends', 'missed_deadlines', 'clamped',
             'healthy', 'reasons')
 START_TIMEOUT = 60.0      # s for a node to come up, and for the plant to find its peers
+EXIT_UNHEALTHY, EXIT_USAGE, EXIT_FAILED, EXIT_INTERRUPTED = 1, 2, 3, 130
 
 
 class SilError(Exception):
     """A run that could not complete: printed as one line with the failing node's last output."""
+
+
+class RecordingLost(SilError):
+    """The run flew to its end but the recorder lost messages (its exit status 1). ``status``: what run_sil
+    returns, its 'lost' naming each topic's counts."""
+
+    def __init__(self, status: dict):
+        super().__init__(status)
+        self.status = status
+
+    def __str__(self) -> str:
+        return lost_text(self.status['lost'])
+
+
+def lost_text(lost: dict) -> str:
+    return 'the recorder lost messages: ' + '; '.join(f'{topic}: {n["lost"]} lost of {n["published"]} published'
+                                                      for topic, n in lost.items())
+
+
+def lost_messages(bag_dir: str) -> dict:
+    """{topic: {'lost', 'published'}} of each topic the bag's recorder counted a loss on (interface.BAG_LOSS)."""
+    from ..bag import BagReader
+    with BagReader(bag_dir) as reader:
+        counts = yaml.safe_load(reader.custom_data.get(interface.BAG_LOSS) or '') or {}
+    return {t: {'lost': c['lost'], 'published': c['published']} for t, c in sorted(counts.items()) if c['lost']}
+
+
+class NodeLogs:
+    """Where a run's node logs go: ``keep`` (a directory made for them, always kept), else a temporary
+    directory that :meth:`done` removes after a clean run and keeps otherwise."""
+
+    def __init__(self, keep: str | None = None):
+        if keep:
+            os.makedirs(keep)
+        self.path = keep or tempfile.mkdtemp(prefix='flexsat_sil_')
+        self.temporary = not keep
+
+    def done(self, clean: bool) -> str | None:
+        """The directory, or None when it was removed."""
+        if self.temporary and clean:
+            shutil.rmtree(self.path, ignore_errors=True)
+            return None
+        return self.path
 
 
 def params_yaml(values: dict) -> str:
@@ -167,10 +216,11 @@ class Progress:
         self._rclpy.try_shutdown(context=self.context)
 
 
-def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.stderr,
-            log_dir: str | None = None, case: str = '', link: bool = False, hosts=None) -> dict:
-    """Fly one run over ROS 2. Returns the plant's final status (from /diagnostics) plus 'healthy',
-    'reasons', 'bag', 'domain_id', 'logs'.
+def run_sil(values: dict, bag_dir: str, *, log_dir: str, record: bool = True, progress=sys.stderr,
+            case: str = '', link: bool = False, hosts=None) -> dict:
+    """Fly one run over ROS 2, the node logs and the run's params file in ``log_dir``. Returns the plant's
+    final status (from /diagnostics) plus 'healthy', 'reasons', 'lost' (RecordingLost's, else {}), 'bag',
+    'domain_id', 'logs'.
 
     ``link``: the controller's torque goes through the link node (values' link_* parameters).
     ``hosts``: a tools.netns.TwoHosts: each node runs in its host's namespace (no progress display:
@@ -179,7 +229,6 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
         raise SilError(f'bag directory {bag_dir} exists; choose another with --bag')
     bag_parent = os.path.dirname(os.path.abspath(bag_dir))
     os.makedirs(bag_parent, exist_ok=True)
-    log_dir = log_dir or tempfile.mkdtemp(prefix='flexsat_sil_')
     run_file = os.path.join(log_dir, 'run_params.yaml')
     with open(run_file, 'w') as f:
         f.write(params_yaml(values))
@@ -211,9 +260,11 @@ def run_sil(values: dict, bag_dir: str, *, record: bool = True, progress=sys.std
                 if proc is not rec:
                     proc.stop()
             procs.stop()
+        status.update(bag=bag_dir if record else None, domain_id=lease.domain_id, logs=log_dir, lost={})
+        if record and rec.returncode == 1:      # the bag lost messages (nodes/recorder.py)
+            raise RecordingLost(dict(status, lost=lost_messages(bag_dir)))
         if record and rec.returncode != 0:
             raise SilError(f'recorder exited with status {rec.returncode}: {_tail(rec.output())}')
-        status.update(bag=bag_dir if record else None, domain_id=lease.domain_id, logs=log_dir)
         return status
 
 
@@ -277,7 +328,13 @@ def add_arguments(p) -> None:
                    help='set one parameter (repeatable)')
     p.add_argument('--mode', choices=('lockstep', 'realtime'), help='clock_mode of the plant')
     p.add_argument('--bag', help='bag directory to write (default bags/<case>_<timestamp>)')
-    p.add_argument('--json', action='store_true', help='print one JSON object')
+    p.add_argument('--logs', metavar='DIR',
+                   help='keep each node\'s output and the run\'s params file in DIR (made; must not exist). '
+                        'Without it they go to a temporary directory, removed after a healthy run whose '
+                        'recording lost nothing, else kept and its path printed')
+    p.add_argument('--json', action='store_true',
+                   help='print one JSON object (also when the run is unhealthy or lost messages: "healthy", '
+                        '"reasons", "lost" per topic, "logs" when kept)')
     p.add_argument('--plot', metavar='FILE.png', help='write the paper-style figure')
     p.add_argument('--link', action='store_true', help='route the torque through the link node (link_*)')
     p.add_argument('--two-hosts', action='store_true',
@@ -294,39 +351,46 @@ def run(a) -> int:
     values = params.resolve(a.params_file, assignments)
     case = params.case_name(a.params_file)
     bag_dir = a.bag or default_bag_dir(case)
-    if os.path.exists(bag_dir):
-        print(f'flexsat sil: error: bag directory {bag_dir} exists; choose another with --bag',
-              file=sys.stderr)
-        return 2
+    for what, path, option in (('bag', bag_dir, '--bag'), ('log', a.logs, '--logs')):
+        if path and os.path.exists(path):
+            print(f'flexsat sil: error: {what} directory {path} exists; choose another with {option}',
+                  file=sys.stderr)
+            return EXIT_USAGE
+    try:
+        logs = NodeLogs(a.logs)
+    except OSError as exc:
+        print(f'flexsat sil: error: --logs {a.logs}: {exc.strerror}', file=sys.stderr)
+        return EXIT_USAGE
     stream = None if a.json else sys.stderr
     if stream:
         print(f'flexsat sil: case {case}, {values["clock_mode"]}, N = {values["num_modes"]}, '
               f'{values["rate_hz"]:g} Hz, {values["duration"]:g} s; bag {bag_dir}', file=stream)
-    log_dir = tempfile.mkdtemp(prefix='flexsat_sil_')
-    if stream:
-        print(f'node logs in {log_dir}', file=stream)
+        print(f'node logs in {logs.path}' + ('' if a.logs else ' (removed after a clean run)'), file=stream)
     t0 = time.monotonic()
     try:
         with (netns.TwoHosts() if a.two_hosts else contextlib.nullcontext()) as hosts:
-            status = run_sil(values, bag_dir, progress=stream, log_dir=log_dir, case=case, link=a.link,
+            status = run_sil(values, bag_dir, progress=stream, log_dir=logs.path, case=case, link=a.link,
                              hosts=hosts)
+    except RecordingLost as exc:
+        status = exc.status
     except (SilError, netns.NamespaceError) as exc:
-        print(f'flexsat sil: error: {exc}', file=sys.stderr)
-        return 2
+        print(f'flexsat sil: error: {exc}; node logs in {logs.done(False)}', file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
-        print(f'\nflexsat sil: interrupted; every process stopped, bag (partial) at {bag_dir}',
-              file=sys.stderr)
-        return 130
+        print(f'\nflexsat sil: interrupted; every process stopped, bag (partial) at {bag_dir}, node logs in '
+              f'{logs.done(False)}', file=sys.stderr)
+        return EXIT_INTERRUPTED
     tr, _ = bag_run.load(bag_dir)
     m = report.metrics(tr)
     if a.plot:
         report.plot(tr, a.plot, title=f'flexsat sil {case} ({values["clock_mode"]})', case=case)
+    clean = status['healthy'] and not status['lost']
+    kept = logs.done(clean)
     run_keys = {k: v for k, v in status.items()
                 if k in RUN_KEYS or k.startswith('fault.') or k.startswith('torque_age_')}
     if a.json:
-        print(json.dumps({'case': case, 'mode': values['clock_mode'], **m, **run_keys, 'bag': bag_dir,
-                          'logs': status['logs'],
-                          **({'plot': a.plot} if a.plot else {})}))
+        print(json.dumps({'case': case, 'mode': values['clock_mode'], **m, **run_keys, 'lost': status['lost'],
+                          'bag': bag_dir, 'logs': kept, **({'plot': a.plot} if a.plot else {})}))
     else:
         print(f'flexsat sil: {status.get("cycles")} cycles in {time.monotonic() - t0:.1f} s '
               f'(real-time factor {status.get("real_time_factor")}), timeouts {status.get("timeouts")}')
@@ -336,8 +400,11 @@ def run(a) -> int:
             print(f'figure: {a.plot}')
     if not status['healthy']:
         print(f'flexsat sil: run unhealthy: {"; ".join(status["reasons"])}', file=sys.stderr)
-        return 1
-    return 0
+    if status['lost']:
+        print(f'flexsat sil: {lost_text(status["lost"])}', file=sys.stderr)
+    if not clean and logs.temporary:
+        print(f'flexsat sil: node logs kept in {kept}', file=sys.stderr)
+    return 0 if clean else EXIT_UNHEALTHY
 
 
 RUN_STARTED = 'run started:'

@@ -5,9 +5,10 @@
     flexsat campaign rerun DIR K [--bag BAGDIR] [--json]
     flexsat campaign report DIR [--json]
 
-Bad input (spec, directory: any file not bound to its campaign, or damaged) is one line on stderr with exit
-status 2, before any run. An interrupted run (Ctrl-C, exit 130) keeps every finished run; the same command
-resumes.
+Bad input (spec, directory: any file not bound to its campaign, or damaged, or in use by another command) is
+one line on stderr with exit status 2, before any run. An interrupted run (Ctrl-C, exit 130) keeps every
+finished run; the same command resumes. A SIL flight (--sil, rerun --bag) that could not be flown is one
+line with exit status 3 (sil.EXIT_FAILED), what was finished before it kept.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import time
 import yaml
 
 from ...model.config import period_ns
+from .. import sil
 from . import engine, figures, silsample, spec as specmod, store as storemod, summary as summod
 
 EXIT_USAGE, EXIT_INTERRUPTED = 2, 130
@@ -119,6 +121,11 @@ def _cmd_run(a) -> int:
     info = info_for(spec)
     columns = row_columns(spec, info)
     specmod.check_memory(spec, len(columns))
+    with storemod.locked(a.out, exclusive=True, make=True):
+        return _run(a, spec, info, columns)
+
+
+def _run(a, spec, info: dict, columns: list[str]) -> int:
     store = storemod.CampaignDir.create_or_resume(a.out, spec, columns, package_version())
     done = store.done()
     todo = [i for i in range(spec.runs) if i not in done]
@@ -171,9 +178,10 @@ def _cmd_run(a) -> int:
 
 
 def _cmd_report(a) -> int:
-    store = storemod.CampaignDir.open(a.dir)
-    spec = archived_spec(store)
-    s, _ = finish(store, spec)
+    with storemod.locked(a.dir, exclusive=True):
+        store = storemod.CampaignDir.open(a.dir)
+        spec = archived_spec(store)
+        s, _ = finish(store, spec)
     if a.json:
         print(json.dumps(storemod.strict_json(s)))
     else:
@@ -183,14 +191,15 @@ def _cmd_report(a) -> int:
 
 
 def _cmd_rerun(a) -> int:
-    store = storemod.CampaignDir.open(a.dir)
-    spec = archived_spec(store)
-    rows = {r['index']: r for r in store.rows()}
-    if a.index not in rows:
-        raise specmod.SpecError(f'run {a.index}: not a finished run of {a.dir} '
-                                f'({len(rows)} finished of {spec.runs})')
-    result = silsample.rerun(rows[a.index], spec, info_for(spec), a.bag,
-                             progress=None if a.json else sys.stderr)
+    with storemod.locked(a.dir, exclusive=False):
+        store = storemod.CampaignDir.open(a.dir)
+        spec = archived_spec(store)
+        rows = {r['index']: r for r in store.rows()}
+        if a.index not in rows:
+            raise specmod.SpecError(f'run {a.index}: not a finished run of {a.dir} '
+                                    f'({len(rows)} finished of {spec.runs})')
+        result = silsample.rerun(rows[a.index], spec, info_for(spec), a.bag,
+                                 progress=None if a.json else sys.stderr)
     if a.json:
         print(json.dumps(storemod.strict_json(result)))
     else:
@@ -208,7 +217,8 @@ def add_arguments(p) -> None:
     r.add_argument('--batch', type=int, metavar='B', help='runs integrated together per task (default: auto)')
     r.add_argument('--scheduler', metavar='tcp://HOST:PORT', help='fly on this Dask distributed scheduler')
     r.add_argument('--sil', type=int, default=0, metavar='K',
-                   help='also fly K runs (the worst among them) through the ROS node set and compare')
+                   help='also fly K runs (the worst among them) through the ROS node set and compare '
+                        '(a flight that cannot be flown: one line, exit status 3)')
     r.add_argument('--no-figures', action='store_true',
                    help='skip the PNGs (`flexsat campaign report DIR` makes them later)')
     r.add_argument('--json', action='store_true', help='print the summary as one JSON object')
@@ -216,7 +226,8 @@ def add_arguments(p) -> None:
     r = sub.add_parser('rerun', help='fly one run of DIR again and compare with its stored row')
     r.add_argument('dir', metavar='DIR')
     r.add_argument('index', type=int, metavar='K')
-    r.add_argument('--bag', metavar='BAGDIR', help='fly it through the ROS node set too, recorded here')
+    r.add_argument('--bag', metavar='BAGDIR', help='fly it through the ROS node set too, recorded here (a '
+                   'flight that cannot be flown: one line, exit status 3)')
     r.add_argument('--json', action='store_true')
     r.set_defaults(campaign_func=_cmd_rerun)
     r = sub.add_parser('report', help='summary and figures again from DIR alone')
@@ -235,3 +246,6 @@ def run(a) -> int:
     except (specmod.SpecError, storemod.StoreError, yaml.YAMLError) as exc:
         print(f'flexsat campaign: error: {exc}', file=sys.stderr)
         return EXIT_USAGE
+    except sil.SilError as exc:
+        print(f'flexsat campaign: error: {exc}', file=sys.stderr)
+        return sil.EXIT_FAILED

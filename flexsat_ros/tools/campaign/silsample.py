@@ -80,13 +80,19 @@ def fly_sil(values: dict, bag_dir: str, case: str, band: float, diverged_at: flo
     loop.simulate on the samples both hold; of a run diverged at ``diverged_at`` [s], loop.simulate up to the
     sample before. {'metrics' (the bag's), 'single' (loop.simulate's), 'max_rel_diff_vs_single',
     'samples_missing' (controls the bag lacks at the end), 'stopped' (the plant's stop: sample time and
-    reason, None if it flew to the end), 'timeouts', 'period'}."""
+    reason, None if it flew to the end), 'timeouts', 'period'}. A flight that could not be flown, or whose
+    recorder lost messages, is a sil.SilError naming the bag and the node logs it kept."""
     from ...bag import BagError
     from ...bag import run as bag_run
     from .. import report, sil
     if not os.path.exists(bag_dir):
         node_values = dict(values, torque_timeout=max(values['torque_timeout'], SIL_TORQUE_TIMEOUT))
-        sil.run_sil(node_values, bag_dir, progress=progress, case=case)
+        logs = sil.NodeLogs()
+        try:
+            sil.run_sil(node_values, bag_dir, progress=progress, log_dir=logs.path, case=case)
+        except sil.SilError as exc:
+            raise sil.SilError(f'SIL flight to {bag_dir}: {exc}; node logs in {logs.done(False)}') from None
+        logs.done(True)     # flown: the comparison below judges it
     try:
         flown = bag_run.load_run(bag_dir)
     except BagError as exc:

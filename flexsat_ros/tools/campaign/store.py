@@ -10,16 +10,23 @@ trusted only when it is whole.
                          run's index and seed, written before the row
     DIR/runs.parquet, DIR/runs.csv, DIR/summary.json   made from the rows; their sha256 in DIR/derived.json
     DIR/figures/*.png    made from the rows and trajectories
+    DIR/.lock            empty: the lock below
 
 A run is finished exactly when its row file exists. Opening a directory (resume, report, rerun) reads the
 manifest and then every file of rows/ and traj/ before anything is written: a file that is not bound to
 this campaign (another campaign's digest, an index outside the runs or other than its name's, the wrong
 seed or columns), damaged, or that is not a row or trajectory at all is refused with one line naming it.
 A derived file is rewritten only when it is the one flexsat last wrote (its sha256 recorded).
+
+One command writes a directory at a time (:func:`locked`): `run` and `report` hold DIR/.lock exclusively
+for as long as they run, `rerun` (which only reads) shares it; a command that cannot take it at once is
+refused, DIR as it was.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime
+import fcntl
 import hashlib
 import io
 import json
@@ -36,6 +43,7 @@ from .spec import MAX_RUNS, run_seed
 
 FORMAT = 'flexsat-campaign/2'
 MANIFEST = 'campaign.json'
+LOCK = '.lock'
 DERIVED = 'derived.json'
 DERIVED_FILES = ('runs.parquet', 'runs.csv', 'summary.json')
 MANIFEST_KEYS = {'digest': str, 'runs': int, 'seed': int, 'spec': dict, 'base_values': dict, 'columns': list,
@@ -112,8 +120,9 @@ class CampaignDir:
     # --- opening -----------------------------------------------------------------------------------
     @classmethod
     def create_or_resume(cls, path: str, spec, columns: list[str], version: str) -> 'CampaignDir':
-        """A new campaign in an absent or empty DIR, or the same campaign's whole DIR to resume."""
-        if os.path.isdir(path) and os.listdir(path):
+        """A new campaign in an absent or empty DIR (but for its lock file), or the same campaign's whole DIR
+        to resume."""
+        if os.path.isdir(path) and set(os.listdir(path)) - {LOCK}:
             store = cls._open(path)
             if store.digest != spec.digest():
                 raise StoreError(f'{path} holds a different campaign (spec '
@@ -367,6 +376,31 @@ class CampaignDir:
 
     def write_json(self, name: str, obj) -> str:
         return self._write_derived(name, json.dumps(strict_json(obj), indent=1, allow_nan=False).encode())
+
+
+@contextlib.contextmanager
+def locked(path: str, exclusive: bool, make: bool = False):
+    """DIR's lock held for the block: ``exclusive`` for a command that writes DIR, shared for one that only
+    reads it; ``make``: an absent DIR is made for it. StoreError, nothing written, when another holds it."""
+    if make and not os.path.exists(path):
+        try:
+            os.makedirs(path)
+        except OSError as exc:
+            raise StoreError(f'{path}: {exc.strerror}') from None
+    entries = set(os.listdir(path)) if os.path.isdir(path) else set()
+    if not (entries & {MANIFEST, LOCK} or make and os.path.isdir(path) and not entries):
+        yield       # no campaign's directory, nor one to make: opening it refuses it, untouched
+        return
+    fd = os.open(os.path.join(path, LOCK), os.O_RDONLY | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, (fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH) | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise StoreError(f'{path} is in use by another flexsat campaign command (it holds {LOCK}){KEPT}: '
+                             'run this one once that has ended') from None
+        yield
+    finally:
+        os.close(fd)
 
 
 def read_table(path: str) -> list[dict]:
