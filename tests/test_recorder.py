@@ -28,6 +28,7 @@ from flexsat_ros.bag import run as bag_run
 from flexsat_ros.nodes.raw import leading_stamp_ns
 from recorded import (A1, DEFAULT_TOPICS, LOOP, RunRecord, missing_samples, recorded,  # noqa: F401
                       recorded_plant_status, write_run_params)
+from rosclient import FLOOD
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

@@ -228,3 +228,37 @@ def test_sil_recorder_loss_is_exit_1_with_the_json_naming_it(tmp_path):
     assert bag_run.load_run(bag_dir).verdict()['loss']['/diagnostics']['lost'] == lost['lost']
     assert out['logs'] == str(logs) and (logs / 'recorder.log').exists() and left_in(tmp) == [logs.name]
     assert f'flexsat sil: node logs kept in {logs}' in lines
+
+
+def test_sil_names_a_foreign_publisher_found_at_the_start(tmp_path):
+    """A torque publisher of another node on the run's domain while the plant starts: the plant finds it in
+    the ROS graph, `flexsat sil` prints it when it is found, and the run ends unhealthy naming it."""
+    from geometry_msgs.msg import WrenchStamped
+    from flexsat_ros.nodes.qos import LOOP_QOS
+    tmp, env = private_tmp(tmp_path)
+    sil = ManagedProcess([*CLI, 'sil', '--params-file', 'config/A1.yaml', '-p', 'duration:=1.0', '--bag',
+                          str(tmp_path / 'bag')], cwd=REPO, env=env, log=tmp_path / 'sil.log').start()
+    held, context = None, None
+    try:
+        logs = wait_until(lambda: next(tmp.glob('flexsat_sil_*'), None), 'no log directory', sil)
+        held = wait_until(lambda: pid_of('plant', logs), 'no plant', sil)
+        os.kill(held, signal.SIGSTOP)
+        environ = dict(v.split(b'=', 1) for v in Path(f'/proc/{held}/environ').read_bytes().split(b'\0') if v)
+        context = Context()
+        rclpy.init(context=context, domain_id=int(environ[b'ROS_DOMAIN_ID']))
+        node = rclpy.create_node('intruder', context=context, enable_rosout=False, start_parameter_services=False)
+        node.create_publisher(WrenchStamped, m.TORQUE.name, LOOP_QOS)
+        os.kill(held, signal.SIGCONT)
+        held = None
+        assert sil.wait(timeout=120) == 1, sil.output()
+    finally:
+        if held:
+            os.kill(held, signal.SIGCONT)
+        sil.stop()
+        if context is not None:
+            rclpy.try_shutdown(context=context)
+    lines = sil.output().splitlines()
+    said = [line for line in lines if line.startswith(f'plant: /{m.TORQUE.name} has publishers of 2 nodes: ')]
+    assert len(said) == 1 and '/intruder' in said[0], lines
+    assert lines.index(said[0]) < min(i for i, line in enumerate(lines) if line.startswith('flexsat sil: 100 cycles'))
+    assert any(line.startswith('flexsat sil: run unhealthy: ') and '/intruder' in line for line in lines), lines

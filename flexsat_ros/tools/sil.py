@@ -147,6 +147,7 @@ class Progress:
         self.last: dict = {}                   # the plant's last status
         self.run_id = ''                       # '' until the plant has started a run
         self.nodes: dict[str, dict] = {}       # node -> its last status
+        self._said: set[tuple[str, str]] = set()
         self._names = {interface.status_name(n): n for n in interface.LOOP_NODES}
         self.node.create_subscription(DiagnosticArray, interface.DIAGNOSTICS.name, self._on_diag,
                                       interface.DIAGNOSTICS_QOS_DEPTH)
@@ -166,6 +167,7 @@ class Progress:
             node = self._names.get(status.name)
             if node is not None:
                 self.nodes[node] = interface.status_values(status)
+                self._say(node, self.nodes[node])
             if node == 'plant':
                 self.last = self.nodes[node]
                 self._show()
@@ -193,6 +195,18 @@ class Progress:
         if not self.last.get('done'):
             out.append('plant: the run did not complete')
         return out
+
+    def _say(self, node: str, st: dict) -> None:
+        """A node's reasons for distrust (foreign traffic found in the graph, before the first sample too)
+        printed as they appear, each once."""
+        if self.stream is None or not (st.get('level', 0) >= 2 or st.get('healthy') is False):
+            return
+        for reason in str(st.get('reasons') or '').split('; '):
+            if reason and (node, reason) not in self._said:
+                self._said.add((node, reason))
+                lead = '\n' if self.stream.isatty() else ''    # off the progress line being rewritten
+                self.stream.write(f'{lead}{node}: {reason}\n')
+                self.stream.flush()
 
     def _show(self) -> None:
         if self.stream is None:
