@@ -326,7 +326,8 @@ def topic(name: str, ns: str | None = None) -> str:
     return f'{ns}/{name.lstrip("/")}' if ns else name
 
 
-# A process sending argv[1] JointStates to topic argv[2] as fast as it can, from a publisher that keeps one.
+# A process sending argv[1] JointStates to topic argv[2] as fast as it can, from a publisher that keeps one,
+# once argv[3] subscriptions (default 1) have matched: a later one would miss the start unseen (volatile).
 FLOOD = '''
 import sys, time, rclpy
 from rclpy.duration import Duration
@@ -338,7 +339,7 @@ rclpy.init()
 node = rclpy.create_node('flood')
 pub = node.create_publisher(JointState, sys.argv[2],
                             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
-while pub.get_subscription_count() < 1:
+while pub.get_subscription_count() < (int(sys.argv[3]) if len(sys.argv) > 3 else 1):
     time.sleep(0.01)
 msg = JointState(name=['a'] * 8, position=[0.1] * 8, velocity=[0.1] * 8, effort=[0.1] * 8)
 for i in range(int(sys.argv[1])):

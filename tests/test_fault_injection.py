@@ -186,7 +186,8 @@ def test_a_flood_is_counted_to_the_last_message(procs, ros, tmp_path):
     add up to what was sent."""
     ns, sent = '/flood', 10_000
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', A1), ns)
-    flood = procs.start([sys.executable, '-c', FLOOD, str(sent), topic(m.MEASUREMENT.name, ns)], name='flood')
+    flood = procs.start([sys.executable, '-c', FLOOD, str(sent), topic(m.MEASUREMENT.name, ns), '2'],
+                        name='flood')     # the controller's subscription and ours
     assert flood.wait(60) == 0, flood.output()
     ctl = node_status(ros, loop.diag, 'controller', ns,
                       until=lambda st: st.get('fault.joint', 0) + st.get('fault.lost', 0) >= sent)
