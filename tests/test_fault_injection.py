@@ -5,8 +5,10 @@ rejected by reason on /diagnostics, and the run must still equal simulate() wher
 change it.
 """
 import collections
+import json
 import signal
 import struct
+import subprocess
 import sys
 
 import pytest
@@ -78,7 +80,7 @@ def test_measurement_check_holds_jointstate_to_its_definition():
         assert exc.value.reason == why, (fields, str(exc.value))
 
 
-def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
+def test_rogue_messages_on_every_loop_topic(procs, ros, ros_environ, tmp_path):
     """Every malformed message is rejected at the node it reaches and counted by reason; none reaches a
     model: the run equals simulate() to round-off, every node still running. The rogue's publishers are
     another node on the run's loop topics: each node that hears them names it, and the run is unhealthy."""
@@ -133,6 +135,11 @@ def test_rogue_messages_on_every_loop_topic(procs, ros, tmp_path):
     assert aside[topic(m.MEASUREMENT.name, ns)] == {'joint': 9, 'shape': 9, 'nonfinite': 6}, aside
     assert any(r.startswith(f'{topic(m.TORQUE.name, ns)}: 3 sample(s) with a second') for r in verdict['foreign'])
     assert verdict['healthy'] is False
+    # regress drives a fresh controller with what the loop used and compares with the torques the plant took
+    regress = subprocess.run([sys.executable, '-m', 'flexsat_ros.tools.cli', 'regress', str(bag), '--json'],
+                             env=ros_environ, capture_output=True, text=True, timeout=120)
+    assert regress.returncode == 0, regress.stdout + regress.stderr
+    assert json.loads(regress.stdout.strip().splitlines()[-1])['max_rel_deviation'] == 0.0, regress.stdout
     print(f'\nrogue: controller rejected {sum(v for k, v in ctl.items() if k.startswith("fault."))}, '
           f'reference {sum(v for k, v in ref.items() if k.startswith("fault."))}; plant counted '
           f'{ {k: v for k, v in plant.items() if k.startswith("fault.")} }; max deviation {max(dev.values()):.1e}; '
