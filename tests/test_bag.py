@@ -461,7 +461,10 @@ def test_sigkill_leaves_bag_readable_to_last_chunk(tmp_path, options):
     assert got == [float(i) for i in range(len(got))]
     assert 2000 - 100 <= md['message_count'] <= len(got) <= md['message_count'] + 2048 // 40
     files = sorted(bag_dir.glob('*.mcap'), key=lambda p: int(p.stem.split('_')[-1]))
-    assert [p.name for p in files] == md['relative_file_paths']
+    # A kill between opening the next file and listing it in metadata.yaml leaves it unlisted, holding no
+    # message yet (readers and recover take every *.mcap in the directory).
+    listed = md['relative_file_paths']
+    assert [p.name for p in files][:len(listed)] == listed and len(files) - len(listed) in (0, 1), (files, listed)
     assert len(files) >= 2 if options else len(files) == 1
     info = bag_info(bag_dir)
     assert not info.complete and info.message_count == len(got)
