@@ -12,6 +12,7 @@ import subprocess
 import sys
 
 import pytest
+from geometry_msgs.msg import WrenchStamped
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
@@ -185,6 +186,33 @@ def test_a_clock_jump_and_a_forged_run_id_leave_the_run_as_it_was(procs, ros, tm
     assert ref['run_id'] == ctl['run_id'] == run['status']['run_id'] and ctl['runs'] == ref['runs'] == 1, (ref, ctl)
     assert ros.node.get_fully_qualified_name() in ref['reasons'] and ref['healthy'] is ctl['healthy'] is False
     print(f'\nclock jump, forged run id: reference {ref["reasons"]}; max deviation {max(dev.values()):.1e}')
+
+
+def test_a_divergence_under_foreign_torques_is_not_blamed_on_the_model(procs, ros, tmp_path):
+    """Well-formed torques of 1e6 N m from a second node, stamped for every sample from t_20: some reach the
+    plant before the controller's, the flexible body leaves the model's validity, and the plant's reason
+    says the torques were not only the controller's, naming the foreign publisher."""
+    ns = '/foreign'
+    values = dict(A1, duration=2.0)
+    T = period_ns(values['rate_hz'])
+    loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
+    torque = ros.publisher(WrenchStamped, topic(m.TORQUE.name, ns))
+
+    def on_meas(msg):
+        if m.to_ns(msg.header.stamp) >= 20 * T:
+            msg_u = WrenchStamped()
+            msg_u.header.stamp, msg_u.header.frame_id = msg.header.stamp, m.BODY_FRAME
+            msg_u.wrench.torque.z = 1e6
+            torque.publish(msg_u)
+    ros.node.create_subscription(JointState, topic(m.MEASUREMENT.name, ns), on_meas, COLLECT_QOS)
+    plant = loop.start_plant(values, 'plant')
+    assert wait_exit(plant, 60.0) == 1, plant.output()[-3000:]
+    st = node_status(ros, loop.diag, 'plant', ns, until=lambda st: 'plant stopped at' in st.get('reasons', ''))
+    stopped = next(r for r in st['reasons'].split('; ') if r.startswith('plant stopped at'))
+    assert stopped.endswith('(under torques of a foreign publisher on the torque topic, not the model\'s doing)'), st
+    assert f'{topic(m.TORQUE.name, ns)} has publishers of 2 nodes: ' in st['reasons'] and \
+        ros.node.get_fully_qualified_name() in st['reasons'], st
+    print(f'\nforeign torques: {stopped}')
 
 
 def test_a_flood_is_counted_to_the_last_message(procs, ros, tmp_path):

@@ -411,7 +411,10 @@ class PlantNode(Node):
             self.get_logger().error(reason)
 
     def _fail(self, exc: Exception):
-        self.failed = f'plant stopped at t = {self.model.t_ns * 1e-9:.3f} s: {exc}'
+        # With a second node on the torque topic the torques were not only the controller's: not the model's fault.
+        foreign = ' (under torques of a foreign publisher on the torque topic, not the model\'s doing)' \
+            if self.peers.reasons else ''
+        self.failed = f'plant stopped at t = {self.model.t_ns * 1e-9:.3f} s: {exc}{foreign}'
         self._error(self.failed)
         self.done = True
         self.publish_status()
