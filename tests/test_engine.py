@@ -58,11 +58,14 @@ def test_each_run_equals_its_single_run_bit_for_bit():
     assert crowd[3].saturated.any()             # the limit was really reached
 
 
-@pytest.mark.parametrize('values', [RUNS[1], RUNS[3], base(torque_delay=0.013, ky_hat_initial=-1e4)],
-                         ids=['disturbance', 'limits', 'delay'])
+@pytest.mark.parametrize('values', [*RUNS, base(torque_delay=0.013, ky_hat_initial=-1e4),
+                                    params.resolve('config/A2.yaml')],
+                         ids=['stiff_hub', 'disturbance', 'sigma_mixed', 'limits', 'frozen_multiply', 'other_beam',
+                              'delay', 'A2_200s'])
 def test_the_nodes_objects_stepped_one_call_at_a_time_are_the_loop(values):
-    """The kernels as the plant, controller and reference nodes call them (one sample per call, from Python)
-    are the whole-run kernel's numbers bit for bit: a lockstep ROS run can equal `flexsat sim` exactly."""
+    """The model as the plant, controller and reference nodes call it (one sample per call, from Python;
+    the law and the generator interpreted, the plant's period compiled) is the whole-run kernel's numbers
+    bit for bit: a lockstep ROS run can equal `flexsat sim` exactly."""
     cfg = loop_config(values)
     plant, law, gen = PlantModel(cfg.plant), AdaptiveLaw(cfg.law), CommandGenerator(cfg.generator)
     u = []

@@ -19,8 +19,8 @@ Never non-finite: an adaptation step that would give a non-finite estimate is re
 estimates are kept and ``refused`` counts it), and a sample whose torque would be non-finite raises
 NonFiniteError with the law's state unchanged. Inputs are checked where they enter (the nodes).
 
-One sample is the kernel ``sample`` (compiled, model/jit.py): the controller node calls it through
-``AdaptiveLaw``, and the whole-run loop (model/loop.py) calls it for every run and sample.
+One sample is ``sample``: the controller node runs it as written through ``AdaptiveLaw``, and the
+whole-run loop (model/loop.py) compiles it for every run and sample, the same numbers (model/jit.py).
 """
 from __future__ import annotations
 
@@ -30,7 +30,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import NonFiniteError
-from .jit import kernel
 
 # ``sample`` outcomes: the law's state is kept unless OK (or REFUSED: the adaptation step alone refused).
 OK, REFUSED, BAD_ERROR, BAD_TORQUE = 0, 1, 2, 3
@@ -66,7 +65,6 @@ class ControlOutput:
     U_hat: tuple
 
 
-@kernel
 def _carried(theta, drive, a, sigma, dt):
     """theta' = -a (drive + sigma theta) over dt, drive held: exact, phi1(z) = expm1(z) / z."""
     z = -a * sigma * dt
@@ -74,7 +72,6 @@ def _carried(theta, drive, a, sigma, dt):
     return theta + -a * (drive + sigma * theta) * dt * phi1
 
 
-@kernel
 def sample(theta, last, weights, sigma, lam, limit, dt, adapt, psi, psi_dot, v, out):
     """One sample of the law, in place: theta = [ky_hat, U_hat] carried over dt with last = (e, v) of the
     previous sample when ``adapt``, then the control. out = [u, u_unlimited, e, saturated]; last becomes
@@ -120,17 +117,13 @@ def error_message(t_ns: int) -> str:
 class AdaptiveLaw:
     """The law and its state (ky_hat, U_hat, the previous sample); ``cfg`` is a model.config.LawConfig.
 
-    ``gains`` and ``cfg`` may be replaced between samples (live parameter changes). Made, it has its kernel
-    compiled or loaded (a first sample on scratch state), so a node's first sample does not wait for it."""
+    ``gains`` and ``cfg`` may be replaced between samples (live parameter changes)."""
 
     def __init__(self, cfg):
         self.cfg = cfg
         self.gains = cfg.gains
         self.refused = 0           # adaptation steps refused for a non-finite result
         self._out = np.zeros(4)
-        self.reset()
-        self.update(1, 0.0, 0.0, (0.0, 0.0, 0.0))
-        self.update(2, 0.0, 0.0, (0.0, 0.0, 0.0))
         self.reset()
 
     def reset(self) -> None:

@@ -3,8 +3,8 @@
 At each sample t_k = k T (integer ns): the plant's measured psi, psi_dot and the generator's v(t_k) go to
 the adaptive law, which returns u_k; the plant advances to t_(k+1) with u_k held (from t_k + torque_delay
 when there is a delay) and the disturbance noise w_k held. The plant, reference and controller nodes call
-the same kernels in this order (plant.period, adaptive.sample, reference.propagate), so a lockstep ROS run
-reproduces this loop bit for bit.
+the same functions in this order (plant.period compiled; adaptive.sample and reference.propagate as
+written, which this loop compiles to the same numbers), so a lockstep ROS run reproduces it bit for bit.
 
 Runs of one ``Batch`` share the number of modes N, the period T and the number of samples K; every other
 parameter may differ. Each run's plant, law and generator are built as the nodes build them (PlantModel,
@@ -21,12 +21,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import NonFiniteError
-from .adaptive import BAD_ERROR, BAD_TORQUE, AdaptiveLaw, error_message, sample, torque_message
+from . import adaptive, reference
+from .adaptive import BAD_ERROR, BAD_TORQUE, AdaptiveLaw, error_message, torque_message
 from .config import generator_config, law_config, num_samples, period_ns, plant_config
 from .integrate import work_size
-from .jit import kernel
+from .jit import compiled, kernel
 from .plant import OK, PlantModel, error, period
-from .reference import CommandGenerator, propagate
+from .reference import CommandGenerator
 from .spacecraft import MU_EARTH, R_EARTH
 
 LAW, PLANT = 1, 2           # which part stopped a run (``fly``'s stop[r, 0])
@@ -94,6 +95,11 @@ APPLIED = {
     'omega_c': lambda pl, law, gen: gen.omega_c,
     'target_pitch': lambda pl, law, gen: float(gen.v[0]),
 }
+
+
+# The law's and the generator's sample, compiled here (their nodes run them as written, model/jit.py).
+sample = compiled(adaptive.sample, _carried=adaptive._carried)
+propagate = compiled(reference.propagate)
 
 
 @kernel

@@ -5,7 +5,7 @@
 v1 holds the target psi*, v2 is the pitch reference [rad], v3 = v2_dot [rad/s]. Time is kept in integer
 nanoseconds, so a sample time k T is exact; a step of any length uses expm(A1 dt), cached per length.
 A new target replaces v1 at the generator's current time: a new maneuver from the current (v2, v3).
-A step is the kernel ``propagate`` (compiled, model/jit.py), which the whole-run loop also calls.
+A step is ``propagate``, run as written here and compiled by the whole-run loop (model/jit.py).
 """
 from __future__ import annotations
 
@@ -13,7 +13,6 @@ import numpy as np
 import scipy.linalg
 
 from . import NonFiniteError
-from .jit import kernel
 
 
 def generator_matrix(zeta_c: float, omega_c: float) -> np.ndarray:
@@ -21,7 +20,6 @@ def generator_matrix(zeta_c: float, omega_c: float) -> np.ndarray:
     return np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [w2, -w2, -2.0 * zeta_c * omega_c]])
 
 
-@kernel
 def propagate(Phi, v, out):
     """out = Phi v, each entry summed over v's index in order."""
     for i in range(3):
@@ -29,13 +27,11 @@ def propagate(Phi, v, out):
 
 
 class CommandGenerator:
-    """The generator and its state v at time t_ns; ``cfg`` is a model.config.GeneratorConfig. Made, it has
-    its kernel compiled or loaded, so a node's first sample does not wait for it."""
+    """The generator and its state v at time t_ns; ``cfg`` is a model.config.GeneratorConfig."""
 
     def __init__(self, cfg):
         self.cfg = cfg
         self._cache: dict[int, np.ndarray] = {}
-        propagate(np.eye(3), np.zeros(3), np.empty(3))
         self.reset()
 
     def reset(self, t_ns: int = 0) -> None:
