@@ -38,7 +38,6 @@ REFERENCE_BUFFER = 16   # reference samples kept for pairing
 class ControllerNode(Node):
     def __init__(self, **kwargs):
         super().__init__('controller', **kwargs)
-        parameters.use_sim_time_by_default(self)
         self.values = parameters.declare(self, 'controller')
         self.law = AdaptiveLaw(law_config(self.values))
         self.add_post_set_parameters_callback(self._on_params)
@@ -138,10 +137,11 @@ class ControllerNode(Node):
         self._last_t = t
         self.counts['samples'] += 1
         self.counts['saturated'] += out.saturated
-        st = self._state
-        st.header.stamp = msg.header.stamp
-        st.position = [out.e, out.ky_hat, *out.U_hat, out.u, out.u_unlimited, float(out.saturated)]
-        self.pub_state.publish(st)
+        if self.pub_state.get_subscription_count():         # nobody to read it: not built
+            st = self._state
+            st.header.stamp = msg.header.stamp
+            st.position = [out.e, out.ky_hat, *out.U_hat, out.u, out.u_unlimited, float(out.saturated)]
+            self.pub_state.publish(st)
 
     def _error(self, reason: str):
         if reason not in self.errors:

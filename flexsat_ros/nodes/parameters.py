@@ -115,7 +115,10 @@ def changed_values(changes: list[Parameter]) -> dict:
 
 
 def use_sim_time_by_default(node) -> None:
-    """Nodes other than the plant follow /clock unless told otherwise (-p use_sim_time:=false)."""
+    """The link follows /clock unless told otherwise (-p use_sim_time:=false). The controller and the
+    reference step on the stamps of what they take, not on the ROS clock, so they keep the system clock:
+    a time source's /clock subscription cost each of them about 60 us of CPU per cycle (bench/sil_loop.py);
+    -p use_sim_time:=true still gives them sim-time log stamps."""
     if 'use_sim_time' not in node._parameter_overrides:
         node.set_parameters([Parameter('use_sim_time', value=True)])
 

@@ -192,6 +192,8 @@ class PlantNode(Node):
         self.counts['published_clock'] += 1
 
     def _publish_truth(self, t_ns: int, X: np.ndarray, u: float):
+        if not self.pub_truth.get_subscription_count():     # nobody to read it: not built (a third of a cycle's
+            return                                          # message work), not counted as published
         N, sc, msg = self.N, self.model.sc, self._truth
         m.set_stamp(msg.header.stamp, t_ns)
         msg.position = [*X[:N + 1].tolist(), sc.tip_deflection(X), 0.0]

@@ -44,7 +44,6 @@ TICKS_KEPT = 4
 class ReferenceNode(Node):
     def __init__(self, **kwargs):
         super().__init__('reference', **kwargs)
-        parameters.use_sim_time_by_default(self)
         self.values = parameters.declare(self, 'reference')
         self.gen = CommandGenerator(generator_config(self.values))
         self.add_post_set_parameters_callback(self._on_params)

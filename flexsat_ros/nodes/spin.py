@@ -19,6 +19,7 @@ import sys
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.task import Future
 from rclpy.signals import SignalHandlerOptions
 
 from .fastdds import HEARTBEAT_PERIOD, use_fastdds_profile
@@ -70,8 +71,11 @@ def run_node(name: str, factory, args=None, *, until=None, executor: str = 'even
     try:
         node = factory()
         ex.add_node(node)
+        # The executor serves events for up to SPIN_TIMEOUT per call (a future nobody completes), not one:
+        # a call per event cost about 100 us of CPU per cycle across the loop (bench/sil_loop.py).
+        never = Future()
         while rclpy.ok() and stop.signum is None and not (until and until(node)):
-            ex.spin_once(timeout_sec=SPIN_TIMEOUT)
+            ex.spin_until_future_complete(never, timeout_sec=SPIN_TIMEOUT)
         if hasattr(node, 'on_exit') and rclpy.ok():
             node.on_exit(interrupted=stop.signum is not None)
     except StartupParameterError as exc:
