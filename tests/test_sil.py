@@ -114,8 +114,9 @@ def test_sil_bad_parameter_is_one_line(tmp_path):
 
 def test_sil_ctrl_c_stops_every_process_and_keeps_the_bag(tmp_path):
     bag_dir = str(tmp_path / 'interrupted')
+    tmp, env = private_tmp(tmp_path)      # the node logs an interrupted run keeps land here
     sil = ManagedProcess([*CLI, 'sil', '--params-file', 'config/A1.yaml', '--bag', bag_dir],
-                         cwd=REPO, log=tmp_path / 'sil.log').start()
+                         cwd=REPO, env=env, log=tmp_path / 'sil.log').start()
     try:
         # Interrupted once the run is flying: the progress shows sim time past 0 (t = 0.00 is printed while
         # the plant still waits for its peers).
@@ -130,6 +131,7 @@ def test_sil_ctrl_c_stops_every_process_and_keeps_the_bag(tmp_path):
     assert 'interrupted' in sil.output()
     logs = re.search(r'node logs in (\S+)', sil.output()).group(1)
     assert processes_naming(logs) == [], 'node processes outlived an interrupted sil'
+    assert left_in(tmp) == [Path(logs).name] and (Path(logs) / 'plant.log').exists(), left_in(tmp)
     info = bag.bag_info(bag_dir)
     assert info.complete, 'the recorder did not finalize the bag on Ctrl-C'
     measured = info.topics['/flexsat/measurement'].message_count
