@@ -341,3 +341,22 @@ def test_children_die_with_parent(mode, sig, expected):
         if parent.poll() is None:
             os.killpg(parent.pid, signal.SIGKILL)
             parent.wait()
+
+
+def test_fast_dds_logs_to_stderr_with_the_flexsat_profile(tmp_path):
+    """Fast DDS's own log lines (here: an error for a domain id with no port, after which the process
+    ends) leave stdout, the JSON of --json commands; and the profile parses (no XMLPARSER error)."""
+    code = textwrap.dedent('''
+        from flexsat_ros.nodes.fastdds import use_fastdds_profile
+        assert use_fastdds_profile()
+        import rclpy
+        rclpy.init()
+        rclpy.create_node('port_too_high')
+    ''')
+    env = dict(os.environ, ROS_DOMAIN_ID='240', TMPDIR=str(tmp_path))
+    for key in ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE'):
+        env.pop(key, None)
+    r = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True, text=True, timeout=60)
+    assert 'RTPS' in r.stderr and 'Error]' in r.stderr, r.stderr
+    assert 'Error]' not in r.stdout, r.stdout
+    assert 'XMLPARSER' not in r.stdout + r.stderr

@@ -1,4 +1,4 @@
-"""A Fast DDS profile for this process: quick participant announcements and writer heartbeats.
+"""A Fast DDS profile for this process: quick participant announcements and writer heartbeats, its log on stderr.
 
 Every flexsat participant takes it (nodes through ``spin.run_node``; ``flexsat sil``'s watcher,
 ``flexsat regress``'s driver), unless the user names a profile file of their own.
@@ -13,23 +13,34 @@ ANNOUNCE_PERIOD = 0.2    # s: this participant re-announces itself this often (F
 HEARTBEAT_PERIOD = 0.1   # s: a reliable writer with unacknowledged data heartbeats this often (Fast DDS: 3 s)
 PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 
+# Fast DDS's own log lines go to stderr (its default consumer writes them to stdout, into a command's
+# --json output).
 _FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <participant profile_name="flexsat_participant" is_default_profile="true">
-    <rtps>
-      <builtin>
-        <discovery_config>
-          <leaseAnnouncement><sec>0</sec><nanosec>{announce_ns}</nanosec></leaseAnnouncement>
-        </discovery_config>
-      </builtin>
-    </rtps>
-  </participant>
-  <data_writer profile_name="flexsat_writer" is_default_profile="true">
-    <times>
-      <heartbeatPeriod><sec>0</sec><nanosec>{heartbeat_ns}</nanosec></heartbeatPeriod>
-    </times>
-  </data_writer>
-</profiles>
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <participant profile_name="flexsat_participant" is_default_profile="true">
+      <rtps>
+        <builtin>
+          <discovery_config>
+            <leaseAnnouncement><sec>0</sec><nanosec>{announce_ns}</nanosec></leaseAnnouncement>
+          </discovery_config>
+        </builtin>
+      </rtps>
+    </participant>
+    <data_writer profile_name="flexsat_writer" is_default_profile="true">
+      <times>
+        <heartbeatPeriod><sec>0</sec><nanosec>{heartbeat_ns}</nanosec></heartbeatPeriod>
+      </times>
+    </data_writer>
+  </profiles>
+  <log>
+    <use_default>FALSE</use_default>
+    <consumer>
+      <class>StdoutErrConsumer</class>
+      <property><name>stderr_threshold</name><value>Log::Kind::Info</value></property>
+    </consumer>
+  </log>
+</dds>
 """
 _PREFIX = 'flexsat_fastdds_'
 
