@@ -170,6 +170,7 @@ def test_a_clock_jump_and_a_forged_run_id_leave_the_run_as_it_was(procs, ros, tm
             done.add('run')
             ros.publisher(Header, topic(m.RUN.name, ns), LATCHED_QOS).publish(Header(frame_id='evil-run-id'))
     ros.node.create_subscription(JointState, topic(m.MEASUREMENT.name, ns), on_meas, COLLECT_QOS)
+    ros.wait_matched(clock)        # the reference hears our tick (a loaded machine discovers it late)
     run = loop.fly(values)
     assert done == {'jump', 'run'}
     dev = compare_with_simulate(run, values, label='after a clock jump and a forged run id', faults_ok=True)
