@@ -256,6 +256,11 @@ def _yaml(custom: dict, key: str) -> dict:
     return doc if isinstance(doc, dict) else {}
 
 
+def lossy_topics(custom: dict[str, str]) -> dict[str, dict]:
+    """{topic: its loss counts} of each topic the recorder counted a lost message on (interface.BAG_LOSS)."""
+    return {t: v for t, v in _yaml(custom, m.BAG_LOSS).items() if isinstance(v, dict) and (v.get('lost') or 0) > 0}
+
+
 def verdict(s: Streams, *, last_s: float, values: dict, run_params_found: bool) -> dict:
     """Whether the bag holds the whole run, losslessly, of a plant that ended well.
 
@@ -289,7 +294,7 @@ def verdict(s: Streams, *, last_s: float, values: dict, run_params_found: bool) 
         partial = True
         reasons.append(f'the recording ends at t = {last_s:g} s of the run\'s {values["duration"]:g} s')
     loss = _yaml(s.custom, m.BAG_LOSS)
-    lossy = {t: v for t, v in loss.items() if isinstance(v, dict) and (v.get('lost') or 0) > 0}
+    lossy = lossy_topics(s.custom)
     reasons += [f'{t}: {v["lost"]} of {v.get("published", "?")} published messages not recorded'
                 for t, v in sorted(lossy.items())]
     if not loss:

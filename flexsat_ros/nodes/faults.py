@@ -10,8 +10,9 @@ class Faults:
         self.counts: dict[str, int] = {}
         self._bursts: dict[str, int] = {}
 
-    def report(self, reason: str, text: str, n: int = 1) -> None:
-        self.counts[reason] = self.counts.get(reason, 0) + n
+    def report(self, reason: str, text: str, count: int = 1) -> None:
+        """``count`` faults of ``reason`` at once (one burst entry)."""
+        self.counts[reason] = self.counts.get(reason, 0) + count
         n = self._bursts.get(reason, 0) + 1
         self._bursts[reason] = n
         if n == 1:

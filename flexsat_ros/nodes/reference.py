@@ -38,7 +38,7 @@ from .qos import LATCHED_QOS, LOOP_QOS, LOOP_READER_QOS
 from .spin import run_node
 
 SENT_KEPT = 4      # published samples kept for resending and for starting the generator again
-TICKS_KEPT = 4
+TICKS_KEPT = 4     # latest ticks taken: a clock jump's later ticks are set aside back to the one before
 
 
 class ReferenceNode(Node):

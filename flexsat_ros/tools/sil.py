@@ -59,11 +59,12 @@ def lost_text(lost: dict) -> str:
 
 
 def lost_messages(bag_dir: str) -> dict:
-    """{topic: {'lost', 'published'}} of each topic the bag's recorder counted a loss on (interface.BAG_LOSS)."""
+    """{topic: {'lost', 'published'}} of each topic the bag's recorder counted a loss on."""
     from ..bag import BagReader
+    from ..bag.run import lossy_topics
     with BagReader(bag_dir) as reader:
-        counts = yaml.safe_load(reader.custom_data.get(interface.BAG_LOSS) or '') or {}
-    return {t: {'lost': c['lost'], 'published': c['published']} for t, c in sorted(counts.items()) if c['lost']}
+        lossy = lossy_topics(reader.custom_data)
+    return {t: {'lost': c['lost'], 'published': c.get('published')} for t, c in sorted(lossy.items())}
 
 
 class NodeLogs:
