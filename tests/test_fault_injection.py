@@ -89,8 +89,8 @@ def test_rogue_messages_on_every_loop_topic(procs, ros, ros_environ, tmp_path):
     values = dict(A1, duration=1.0, torque_timeout=30.0)
     T = period_ns(values['rate_hz'])
     bag = tmp_path / 'rogue'
-    rec = procs.start_node('recorder', ['--bag', str(bag), '--ros-args', '-r', f'__ns:={ns}', '-r', '/clock:=clock', '-p',
-                                        f'run_params_file:={write_run_params(tmp_path / "run.yaml", values)}'])
+    rec = procs.start_node('recorder', ['--bag', str(bag), '--ros-args', '-r', f'__ns:={ns}', '-r', '/clock:=clock',
+                                        '-p', f'run_params_file:={write_run_params(tmp_path / "run.yaml", values)}'])
     assert rec.wait_for_output('recording', 30), rec.output()
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
     rogue = Rogue(ros, ns, T, at={10, 40, 70})
@@ -190,24 +190,34 @@ def test_a_clock_jump_and_a_forged_run_id_leave_the_run_as_it_was(procs, ros, tm
 
 
 def test_a_divergence_under_foreign_torques_is_not_blamed_on_the_model(procs, ros, tmp_path):
-    """Well-formed torques of 1e6 N m from a second node, stamped for every sample from t_20: some reach the
-    plant before the controller's, the flexible body leaves the model's validity, and the plant's reason
-    says the torques were not only the controller's, naming the foreign publisher."""
+    """From t_20 the controller is held (SIGSTOP: still a publisher on the torque topic) and a second node
+    answers every measurement with a well-formed 1e6 N m: the flexible body leaves the model's validity,
+    and the plant's reason says the torques were not only the controller's, naming the foreign publisher."""
     ns = '/foreign'
     values = dict(A1, duration=2.0)
     T = period_ns(values['rate_hz'])
     loop = Loop(procs, ros, write_params(tmp_path / 'loop.yaml', values), ns)
     torque = ros.publisher(WrenchStamped, topic(m.TORQUE.name, ns))
+    held = []
 
     def on_meas(msg):
-        if m.to_ns(msg.header.stamp) >= 20 * T:
-            msg_u = WrenchStamped()
-            msg_u.header.stamp, msg_u.header.frame_id = msg.header.stamp, m.BODY_FRAME
-            msg_u.wrench.torque.z = 1e6
-            torque.publish(msg_u)
+        if m.to_ns(msg.header.stamp) < 20 * T:
+            return
+        if not held:
+            loop.controller.send_signal(signal.SIGSTOP)
+            held.append(loop.controller)
+        msg_u = WrenchStamped()
+        msg_u.header.stamp, msg_u.header.frame_id = msg.header.stamp, m.BODY_FRAME
+        msg_u.wrench.torque.z = 1e6
+        torque.publish(msg_u)
     ros.node.create_subscription(JointState, topic(m.MEASUREMENT.name, ns), on_meas, COLLECT_QOS)
-    plant = loop.start_plant(values, 'plant')
-    assert wait_exit(plant, 60.0) == 1, plant.output()[-3000:]
+    ros.wait_matched(torque)        # the plant hears our torques (a loaded machine discovers them late)
+    try:
+        plant = loop.start_plant(values, 'plant')
+        assert wait_exit(plant, 60.0) == 1, plant.output()[-3000:]
+    finally:
+        for proc in held:
+            proc.send_signal(signal.SIGCONT)
     st = node_status(ros, loop.diag, 'plant', ns, until=lambda st: 'plant stopped at' in st.get('reasons', ''))
     stopped = next(r for r in st['reasons'].split('; ') if r.startswith('plant stopped at'))
     assert stopped.endswith('(under torques of a foreign publisher on the torque topic, not the model\'s doing)'), st

@@ -84,8 +84,8 @@ class PlantNode(Node):
         self.faults = Faults(self.get_logger())
         self.peers = PeerWatch(self, self.faults, then=lambda: self.errors.extend(
             r for r in self.peers.reasons if r not in self.errors))
-        self.create_subscription(WrenchStamped, m.TORQUE.name, self._on_torque, LOOP_READER_QOS,
-                                 event_callbacks=self.peers.callbacks(m.TORQUE.name))
+        self._torque_sub = self.create_subscription(WrenchStamped, m.TORQUE.name, self._on_torque, LOOP_READER_QOS,
+                                                    event_callbacks=self.peers.callbacks(m.TORQUE.name))
         self.create_service(Trigger, '~/start', self._on_start)
 
         self._meas = JointState(name=[m.MEASUREMENT_JOINT], position=[0.0], velocity=[0.0])
@@ -192,8 +192,9 @@ class PlantNode(Node):
         self.counts['published_clock'] += 1
 
     def _publish_truth(self, t_ns: int, X: np.ndarray, u: float):
-        if not self.pub_truth.get_subscription_count():     # nobody to read it: not built (a third of a cycle's
-            return                                          # message work), not counted as published
+        # Nobody to read it: not built (a third of a cycle's message work) and not counted as published.
+        if not self.pub_truth.get_subscription_count():
+            return
         N, sc, msg = self.N, self.model.sc, self._truth
         m.set_stamp(msg.header.stamp, t_ns)
         msg.position = [*X[:N + 1].tolist(), sc.tip_deflection(X), 0.0]
@@ -413,9 +414,10 @@ class PlantNode(Node):
             self.get_logger().error(reason)
 
     def _fail(self, exc: Exception):
-        # With a second node on the torque topic the torques were not only the controller's: not the model's fault.
+        # With a second publisher on the torque topic (matched at once; the graph names it later, in peers'
+        # reasons) the torques were not only the controller's: not the model's fault.
         foreign = ' (under torques of a foreign publisher on the torque topic, not the model\'s doing)' \
-            if self.peers.reasons else ''
+            if self._torque_sub.get_publisher_count() > 1 else ''
         self.failed = f'plant stopped at t = {self.model.t_ns * 1e-9:.3f} s: {exc}{foreign}'
         self._error(self.failed)
         self.done = True
